@@ -1,0 +1,48 @@
+"""Shared helpers for benchmark scripts: a Markdown table and an entry in RESULTS.md."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import subprocess
+from pathlib import Path
+
+RESULTS = Path(__file__).with_name("RESULTS.md")
+
+
+def table(header, rows) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def machine() -> str:
+    import jax
+    import mujoco
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    dev = jax.devices()[0]
+    return (
+        f"{cpu}, {os.cpu_count()} cores; device {dev.platform}:{dev.device_kind}; Python {platform.python_version()}, "
+        f"jax {jax.__version__}, mujoco {mujoco.__version__}"
+    )
+
+
+def record(title: str, text: str, meta: dict | None = None, path: Path = RESULTS) -> None:
+    """Appends one dated, attributed entry; written in one call so a crash leaves no half row."""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).parent).stdout.strip()
+    except OSError:
+        commit = ""
+    when = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
+    extra = ", ".join(f"{k}={v}" for k, v in (meta or {}).items())
+    entry = f"\n## {title}\n\n{when}, commit {commit or '?'}; {machine()}\n{extra}\n\n{text}\n"
+    with open(path, "a") as f:
+        f.write(entry)

@@ -1,0 +1,178 @@
+"""RFV rule bases: static spec, controller pytree, one inference step and the recurrent rollout.
+
+Paper eqs. 2-5 (Kavka, Schoenauer, Roggero, GECCO 2005). A controller has ``l`` external inputs
+``x``, ``r`` internal units ``h`` and ``m`` external outputs ``y``. Its rules see the normalised
+input ``I = x:h`` (length ``n = l + r``, every coordinate in [0, 1]) and produce
+
+    O_i = sum_k mu_k(I) (a_k0^i + sum_j a_kj^i I_j),      i = 1 .. m + r,
+
+where ``mu`` is the Delaunay-simplex membership (:mod:`rfvjax.delaunay`).
+
+Conventions (the paper writes both ``v:y`` and ``y:v``):
+
+* ``O = y : h'``: the first ``m`` entries are the external outputs, the last ``r`` are the
+  internal values fed back at the next step. This is also the column order of the paper's
+  Table 3 (``v1, v2`` motors, then ``y1``).
+* Consequents act on the *normalised* input ``I``; column 0 of a coefficient row is the
+  constant term ``a_k0``.
+* External inputs are mapped from ``[input_low, input_high]`` to [0, 1]. Internal values are
+  mapped from ``[internal_low, internal_high]`` (default [0, 1]) and then **clipped** to [0, 1]
+  before they re-enter: an internal unit can never drive the query out of the domain, and a
+  value fed back outside its bounds acts exactly like the nearest bound. The raw (unclipped)
+  value is what the rollout reports as the internal trace.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfvjax import delaunay
+
+__all__ = ["ControllerSpec", "Controller", "InferenceState", "prepare", "init_state", "step", "refresh", "rollout",
+           "empty", "normalize_inputs"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerSpec:
+    """Static shape information (Python values; fixes compiled shapes)."""
+
+    n_inputs: int  # l, external inputs
+    n_outputs: int  # m, external outputs
+    n_internal: int  # r, internal (recurrent) units
+    capacity: int  # K, maximum number of rules
+    input_low: tuple = ()  # (l,) lower input bounds, default 0
+    input_high: tuple = ()  # (l,) upper input bounds, default 1
+    internal_low: tuple = ()  # (r,) default 0
+    internal_high: tuple = ()  # (r,) default 1
+    refactor_every: int = 64  # rebuild the LP basis inverse this often in rollouts
+
+    def __post_init__(self):
+        for name in ("n_inputs", "n_outputs", "n_internal", "capacity", "refactor_every"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < 0:
+                raise ValueError(f"ControllerSpec.{name} must be a non-negative int, got {v!r}")
+        if self.n_inputs + self.n_internal < 1 or self.n_outputs + self.n_internal < 1:
+            raise ValueError("a controller needs at least one input and one output")
+        if self.capacity < 1:
+            raise ValueError("ControllerSpec.capacity must be >= 1")
+        for lo_name, hi_name, size in (("input_low", "input_high", self.n_inputs),
+                                       ("internal_low", "internal_high", self.n_internal)):
+            lo = tuple(float(v) for v in getattr(self, lo_name)) or (0.0,) * size
+            hi = tuple(float(v) for v in getattr(self, hi_name)) or (1.0,) * size
+            if len(lo) != size or len(hi) != size:
+                raise ValueError(f"{lo_name}/{hi_name} must have {size} entries, got {len(lo)} and {len(hi)}")
+            if any(not (h > l) for l, h in zip(lo, hi)) or not np.all(np.isfinite(lo + hi)):
+                raise ValueError(f"{lo_name} must be finite and strictly below {hi_name}: {lo} vs {hi}")
+            object.__setattr__(self, lo_name, lo)
+            object.__setattr__(self, hi_name, hi)
+
+    @property
+    def n_rule_inputs(self) -> int:
+        """n = l + r, the dimension of the sites."""
+        return self.n_inputs + self.n_internal
+
+    @property
+    def n_rule_outputs(self) -> int:
+        """m + r, the number of coefficient rows per rule."""
+        return self.n_outputs + self.n_internal
+
+
+class Controller(NamedTuple):
+    """One RFV controller at fixed capacity K. Vmap or stack it for populations."""
+
+    sites: jax.Array  # (K, l+r) float in [0, 1]
+    coeffs: jax.Array  # (K, m+r, l+r+1) float; [..., 0] is the constant term
+    active: jax.Array  # (K,) bool
+    frozen: jax.Array  # (K,) bool: a-priori rules evolution must not change
+
+
+class InferenceState(NamedTuple):
+    """Recurrent state carried between steps."""
+
+    h: jax.Array  # (r,) raw internal values
+    lp: delaunay.LPState  # the previous step's optimal basis (warm start)
+
+
+def empty(spec: ControllerSpec, dtype=jnp.float32) -> Controller:
+    """A controller with no active rule (fill it with ``.at[]`` or load a rule file)."""
+    K, n, o = spec.capacity, spec.n_rule_inputs, spec.n_rule_outputs
+    return Controller(jnp.zeros((K, n), dtype), jnp.zeros((K, o, n + 1), dtype), jnp.zeros((K,), bool),
+                      jnp.zeros((K,), bool))
+
+
+def normalize_inputs(spec: ControllerSpec, x: jax.Array, h: jax.Array) -> jax.Array:
+    """I = x:h mapped to the unit cube (internal part clipped, see module docstring)."""
+    dt = x.dtype if spec.n_inputs else h.dtype
+    lo, hi = jnp.asarray(spec.input_low, dt), jnp.asarray(spec.input_high, dt)
+    ilo, ihi = jnp.asarray(spec.internal_low, dt), jnp.asarray(spec.internal_high, dt)
+    xn = (x - lo) / (hi - lo)
+    hn = jnp.clip((h - ilo) / (ihi - ilo), 0.0, 1.0)
+    return jnp.concatenate([xn, hn])
+
+
+def prepare(spec: ControllerSpec, ctrl: Controller) -> delaunay.SiteSet:
+    """The controller's site set, ready for repeated membership solves."""
+    return delaunay.build(ctrl.sites, ctrl.active)
+
+
+def _outputs(spec, ctrl, ss, lp, I):
+    mu = delaunay.weights(ss, jax.lax.stop_gradient(lp), I)
+    rule_out = ctrl.coeffs[..., 0] + jnp.einsum("koj,j->ko", ctrl.coeffs[..., 1:], I)
+    O = mu @ rule_out
+    return O[: spec.n_outputs], O[spec.n_outputs:]
+
+
+def init_state(spec: ControllerSpec, ctrl: Controller, ss: delaunay.SiteSet, x0: jax.Array,
+               h0: jax.Array | None = None) -> InferenceState:
+    """Cold-solves the first query so that :func:`step` can warm-start from it."""
+    h0 = jnp.zeros((spec.n_internal,), ctrl.sites.dtype) if h0 is None else jnp.asarray(h0, ctrl.sites.dtype)
+    lp = delaunay.solve_primal(ss, normalize_inputs(spec, jnp.asarray(x0, ctrl.sites.dtype), h0))
+    return InferenceState(h=h0, lp=lp)
+
+
+def step(spec: ControllerSpec, ctrl: Controller, ss: delaunay.SiteSet, state: InferenceState, x: jax.Array):
+    """One inference step: returns (y (m,), new state with h' (r,)), paper eqs. 2-5."""
+    I = normalize_inputs(spec, x, state.h)
+    lp = delaunay.solve_dual(ss, state.lp, I)
+    y, h_next = _outputs(spec, ctrl, ss, lp, I)
+    return y, InferenceState(h=h_next, lp=lp)
+
+
+def refresh(ss: delaunay.SiteSet, state: InferenceState, spec: ControllerSpec, x: jax.Array) -> InferenceState:
+    """Rebuilds the warm-start basis from scratch (call every few dozen steps in long loops)."""
+    I = normalize_inputs(spec, x, state.h)
+    return state._replace(lp=delaunay.refactor(ss, state.lp.basis, I))
+
+
+def rollout(spec: ControllerSpec, ctrl: Controller, xs: jax.Array, h0: jax.Array | None = None):
+    """Runs the controller over external inputs xs (T, l) with ``lax.scan``.
+
+    Returns:
+      (ys (T, m), hs (T, r), converged (T,) bool): outputs, the internal values produced at each
+      step (fed back at the next), and whether every membership solve converged.
+    """
+    xs = jnp.asarray(xs, ctrl.sites.dtype)
+    T = xs.shape[0]
+    ss = prepare(spec, ctrl)
+    state = init_state(spec, ctrl, ss, xs[0], h0)
+    R = max(1, min(spec.refactor_every, T))
+    pad = (-T) % R
+    xs_p = jnp.concatenate([xs, jnp.broadcast_to(xs[-1:], (pad,) + xs.shape[1:])]) if pad else xs
+
+    def one(state, x):
+        y, state = step(spec, ctrl, ss, state, x)
+        return state, (y, state.h, state.lp.converged)
+
+    def block(state, xb):
+        state = refresh(ss, state, spec, xb[0])
+        return jax.lax.scan(one, state, xb)
+
+    _, (ys, hs, conv) = jax.lax.scan(block, state, xs_p.reshape((-1, R) + xs.shape[1:]))
+    ys = ys.reshape((-1, spec.n_outputs))[:T]
+    hs = hs.reshape((-1, spec.n_internal))[:T]
+    return ys, hs, conv.reshape(-1)[:T]

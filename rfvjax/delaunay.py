@@ -1,0 +1,536 @@
+"""Delaunay-simplex membership of the Recurrent Fuzzy Voronoi model, in jitted JAX.
+
+Kavka, Schoenauer and Roggero, "Evolution of Voronoi based Fuzzy Recurrent Controllers",
+GECCO 2005, eq. 7 and Fig. 3: the membership of input ``x`` in rule ``k`` is the barycentric
+coordinate of ``x`` with respect to site ``P_k`` in the Delaunay simplex that contains ``x``,
+and 0 when ``P_k`` is not a vertex of that simplex.
+
+How it is computed. The Delaunay simplex containing ``x`` is the optimal basis of the linear
+programme (paraboloid lifting)
+
+    min  sum_i lam_i c(p_i)   s.t.  sum_i lam_i p_i = x,  sum_i lam_i = 1,  lam >= 0,
+
+with ``c(p) = |p|^2`` and the optimal ``lam`` are the barycentric coordinates. We solve it with
+a small revised simplex method on a fixed-capacity tableau, so shapes never depend on how many
+sites are active:
+
+* ``n + 1`` *virtual vertices* of a bounding simplex around the unit cube make the problem
+  feasible for every query in the cube. A lexicographic cost first minimises the total weight on
+  virtual vertices and only then the lifted cost, so inside the convex hull of the real sites the
+  answer is exactly their Delaunay triangulation, whatever the size of the bounding simplex.
+* Outside the hull some weight stays on virtual vertices; we renormalise the real-site weights.
+  The result is continuous, non-negative and sums to 1 over the real sites (see
+  :func:`membership`).
+* Degenerate site sets are normal here (a-priori rules on unit-cube corners are co-spherical), so
+  the lifting gets a tiny quadratic perturbation ``delta * q(p)`` that depends only on a site's
+  coordinates. Every query then sees one consistent triangulation, which keeps memberships
+  continuous and makes padded and compacted site sets give identical results. Dantzig pricing
+  switches to Bland's rule after two non-improving pivots to rule out cycling. Duplicate sites
+  are solved once and share their weight equally.
+* Only the right-hand side depends on ``x``, so an optimal basis for one query is dual feasible
+  for every query of the same site set. Batched cold queries start a dual simplex from the basis
+  of the nearest *anchor* (one per site); rollouts start from the previous step's basis
+  (:func:`solve_dual`), which typically needs no pivot at all.
+
+Everything here is pure and traceable; jit and vmap are the caller's.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "SiteSet",
+    "LPState",
+    "Anchors",
+    "Info",
+    "build",
+    "build_anchors",
+    "solve_primal",
+    "solve_dual",
+    "solve_from_anchors",
+    "refactor",
+    "weights",
+    "membership",
+    "membership_info",
+    "membership_trajectory",
+    "track",
+]
+
+# Bounding simplex {z >= -MARGIN, sum(z + MARGIN) <= n (1 + MARGIN) + MARGIN} around [0, 1]^n.
+# Moderate on purpose: its vertices enter the basis outside the hull and huge coordinates would
+# cost precision in float32.
+_MARGIN = 2.0
+
+
+def _tols(dtype):
+    """Tolerances: feasibility, pivot size, and one per cost level (virtual, lifted, tie-break).
+
+    The lifted level's tolerance is the crux in float32: it must exceed the rounding noise of
+    the reduced costs (so exact ties on co-spherical sites are seen as ties and go to the
+    tie-break level the same way for every query) yet stay below the gaps of sites in general
+    position (so the triangulation is still Delaunay's).
+    """
+    if jnp.dtype(dtype) == jnp.float64:
+        return 1e-11, 1e-9, (1e-12, 1e-11, 1e-11)
+    return 2e-6, 1e-5, (1e-6, 1e-5, 1e-5)
+
+
+def _perturbation_matrix(n: int) -> np.ndarray:
+    # A fixed, "generic" symmetric matrix: off-diagonal terms break the ties of grids and cube
+    # corners (a separable tie-break would not), irrational-looking entries avoid new ties.
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    q = np.sin(1.0 + 1.7 * i + 2.3 * j + 0.9 * i * j) + np.cos(0.5 + 1.3 * (i + j))
+    return 0.5 * (q + q.T)
+
+
+class SiteSet(NamedTuple):
+    """One site set prepared for the LP. Columns: K real sites, then n + 1 virtual vertices."""
+
+    A: jax.Array  # (n+1, N) float: columns [p; 1], N = K + n + 1
+    C: jax.Array  # (3, N) float: lexicographic costs: virtual weight, lifting, tie-break
+    allowed: jax.Array  # (N,) bool: may enter the basis (active, not a later duplicate)
+    rep: jax.Array  # (K,) int32: index of the first identical active site
+    share: jax.Array  # (K,) float: 1 / size of the duplicate group (0 if inactive)
+
+
+class LPState(NamedTuple):
+    """A simplex basis and what the solver needs to continue from it."""
+
+    basis: jax.Array  # (n+1,) int32 column indices
+    Binv: jax.Array  # (n+1, n+1) float
+    xB: jax.Array  # (n+1,) float basic weights
+    D: jax.Array  # (3, N) float reduced costs, one row per cost level
+    converged: jax.Array  # () bool: optimal within the iteration cap
+    pivots: jax.Array  # () int32: pivots of the last solve
+
+
+class Anchors(NamedTuple):
+    """Solved anchor queries of one site set: warm starts for batched cold queries."""
+
+    points: jax.Array  # (K, n)
+    valid: jax.Array  # (K,) bool
+    states: LPState  # batched over K
+
+
+class Info(NamedTuple):
+    converged: jax.Array  # bool, same batch shape as the queries
+    pivots: jax.Array  # int32, same batch shape as the queries
+
+
+# Small products written as multiply-and-sum: under vmap XLA:CPU turns jnp.dot on 7x7 blocks
+# into batched GEMM calls with a large fixed cost each, while these fuse into plain loops.
+def _mv(M, v):
+    return jnp.sum(M * v[None, :], axis=1)
+
+
+def _vm(v, M):
+    return jnp.sum(v[:, None] * M, axis=0)
+
+
+def _mm(A, B):
+    return jnp.sum(A[:, :, None] * B[None, :, :], axis=1)
+
+
+def _virtual_vertices(n: int, dtype) -> jax.Array:
+    side = n * (1.0 + _MARGIN) + _MARGIN
+    v0 = -_MARGIN * np.ones(n)
+    return jnp.asarray(np.vstack([v0, v0 + side * np.eye(n)]), dtype)
+
+
+def build(sites: jax.Array, active: jax.Array) -> SiteSet:
+    """Prepares a site set (K, n) with mask (K,) for :func:`solve_primal` / :func:`solve_dual`."""
+    K, n = sites.shape
+    dtype = sites.dtype
+    active = active.astype(bool)
+    pts = jnp.concatenate([sites, _virtual_vertices(n, dtype)], axis=0)  # (N, n)
+    A = jnp.concatenate([pts.T, jnp.ones((1, K + n + 1), dtype)], axis=0)
+    # Lifting centred on the cube's centre: no reduced cost changes (the difference is affine)
+    # but magnitudes, hence float32 rounding, stay small. The third level is a symbolic
+    # perturbation of the lifting: it only decides exact (within tolerance) ties, so it never
+    # moves a triangulation of sites in general position.
+    u = sites - 0.5
+    Q = jnp.asarray(_perturbation_matrix(n), dtype)
+    zeros = jnp.zeros((n + 1,), dtype)
+    C = jnp.stack(
+        [
+            jnp.concatenate([jnp.zeros((K,), dtype), jnp.ones((n + 1,), dtype)]),
+            jnp.concatenate([jnp.sum(u * u, axis=1), zeros]),
+            jnp.concatenate([jnp.einsum("ki,ij,kj->k", u, Q, u), zeros]),
+        ]
+    )
+    same = jnp.all(sites[:, None, :] == sites[None, :, :], axis=-1) & active[:, None] & active[None, :]
+    rep = jnp.argmax(same, axis=1).astype(jnp.int32)  # first identical active site
+    count = jnp.sum(same, axis=1)
+    share = jnp.where(active, 1.0 / jnp.maximum(count, 1), 0.0).astype(dtype)
+    is_rep = active & (rep == jnp.arange(K))
+    allowed = jnp.concatenate([is_rep, jnp.ones((n + 1,), bool)])
+    return SiteSet(A=A, C=C, allowed=allowed, rep=rep, share=share)
+
+
+def _rhs(x: jax.Array) -> jax.Array:
+    x = jnp.clip(x, 0.0, 1.0)  # the domain is the unit cube; sites live in it too
+    return jnp.concatenate([x, jnp.ones((1,), x.dtype)])
+
+
+def _clean(ss: SiteSet, basis, D):
+    # Basic columns have zero reduced cost by definition; pin them against drift. And once no
+    # virtual vertex is basic the first-level prices are exactly the first-level costs: rounding
+    # would otherwise leave tiny values that confuse the lexicographic tests in float32.
+    K = ss.rep.shape[0]
+    D = jnp.concatenate([jnp.where(jnp.all(basis < K), ss.C[0], D[0])[None], D[1:]])
+    is_basic = _is_basic(basis, D.shape[1])
+    return jnp.where(is_basic, 0.0, D)
+
+
+def refactor(ss: SiteSet, basis: jax.Array, x: jax.Array) -> LPState:
+    """Recomputes inverse, weights and reduced costs of ``basis`` from scratch (no drift)."""
+    Binv = jnp.linalg.inv(ss.A[:, basis])
+    D = ss.C - _mm(_mm(ss.C[:, basis], Binv), ss.A)
+    return LPState(
+        basis=basis.astype(jnp.int32),
+        Binv=Binv,
+        xB=_mv(Binv, _rhs(x)),
+        D=_clean(ss, basis, D),
+        converged=jnp.ones((), bool),
+        pivots=jnp.zeros((), jnp.int32),
+    )
+
+
+def _pivot(ss: SiteSet, st: LPState, r, q, col, b) -> LPState:
+    """Basis change: column q enters in row r; col = Binv @ A[:, q]."""
+    piv = col[r]
+    row_r = st.Binv[r]
+    Binv = st.Binv - jnp.outer(col - jax.nn.one_hot(r, col.shape[0], dtype=col.dtype), row_r) / piv
+    basis = jnp.where(jnp.arange(st.basis.shape[0]) == r, q, st.basis).astype(jnp.int32)
+    # One Newton-Schulz step keeps the updated inverse at working precision, and prices are
+    # recomputed from it rather than updated: in float32 accumulated update errors exceed the
+    # tie tolerance and different queries would then break co-spherical ties differently.
+    B = ss.A[:, basis]
+    Binv = _mm(Binv, 2.0 * jnp.eye(B.shape[0], dtype=B.dtype) - _mm(B, Binv))
+    D = ss.C - _mm(_mm(ss.C[:, basis], Binv), ss.A)
+    return st._replace(basis=basis, Binv=Binv, xB=_mv(Binv, b), D=_clean(ss, basis, D), pivots=st.pivots + 1)
+
+
+def _lex_argmin(V, mask, tols, bland):
+    """Index minimising the rows of V (L, N) lexicographically over mask, with tolerances.
+
+    Among ties at every level the smallest index wins under Bland's rule, else the smallest
+    last-level value.
+    """
+    cand = mask
+    for lvl in range(V.shape[0]):
+        m = jnp.min(jnp.where(cand, V[lvl], jnp.inf))
+        last = cand
+        cand = cand & (V[lvl] <= m + tols[lvl])
+    return jnp.where(bland, jnp.argmax(cand), jnp.argmin(jnp.where(last, V[-1], jnp.inf)))
+
+
+def _lex_negative(D, mask, tols):
+    """Columns with a lexicographically negative reduced cost, and the first level at which."""
+    neg = jnp.zeros(D.shape[1:], bool)
+    tie = mask
+    for lvl in range(D.shape[0]):
+        neg = neg | (tie & (D[lvl] < -tols[lvl]))
+        tie = tie & (jnp.abs(D[lvl]) <= tols[lvl])
+    return neg
+
+
+def _lex_clamp(D, tols):
+    """Removes rounding noise that makes a lexicographically non-negative price look negative.
+
+    A level is clamped at 0 only where all earlier levels are zero: a column with a positive
+    lifted price may well have a negative tie-break price, and the ratio test needs its value.
+    """
+    rows, tie = [], jnp.ones(D.shape[1:], bool)
+    for lvl in range(D.shape[0]):
+        rows.append(jnp.where(tie, jnp.maximum(D[lvl], 0.0), D[lvl]))
+        tie = tie & (jnp.abs(D[lvl]) <= tols[lvl])
+    return jnp.stack(rows)
+
+
+def _is_basic(basis, N: int):
+    return jnp.any(jnp.arange(N)[:, None] == basis[None, :], axis=1)
+
+
+def _basic_mask(st: LPState, N: int):
+    return _is_basic(st.basis, N)
+
+
+def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200) -> LPState:
+    """Cold solve from the all-virtual basis (always primal feasible for x in the cube)."""
+    n = ss.A.shape[0] - 1
+    K = ss.rep.shape[0]
+    N = ss.A.shape[1]
+    feas_tol, piv_tol, tols = _tols(ss.A.dtype)
+    b = _rhs(x)
+    st0 = refactor(ss, jnp.arange(K, K + n + 1, dtype=jnp.int32), x)
+
+    def entering(st, bland):
+        ok = ss.allowed & ~_basic_mask(st, N)
+        neg = _lex_negative(st.D, ok, tols)
+        # Dantzig: the most negative price at the first level where some price is negative.
+        level_any = [jnp.any(_lex_negative(st.D[: l + 1], ok, tols)) for l in range(st.D.shape[0])]
+        q = jnp.argmin(jnp.where(neg, st.D[-1], jnp.inf))
+        for lvl in reversed(range(st.D.shape[0] - 1)):
+            q = jnp.where(level_any[lvl], jnp.argmin(jnp.where(neg, st.D[lvl], jnp.inf)), q)
+        return jnp.where(bland, jnp.argmax(neg), q), jnp.any(neg)
+
+    def cond(c):
+        st, _, _, go = c
+        return go & (st.pivots < max_pivots)
+
+    def body(c):
+        st, degen, bland, _ = c
+        q, _ = entering(st, bland)
+        col = _mv(st.Binv, ss.A[:, q])
+        pos = col > piv_tol
+        ratio = jnp.where(pos, jnp.maximum(st.xB, 0.0) / jnp.where(pos, col, 1.0), jnp.inf)
+        rmin = jnp.min(ratio)
+        # Ties in the ratio test: Bland takes the smallest basic index, else the first row.
+        tie = pos & (ratio <= rmin + feas_tol)
+        r_bland = jnp.argmin(jnp.where(tie, st.basis, jnp.iinfo(jnp.int32).max))
+        r = jnp.where(bland, r_bland, jnp.argmax(tie))
+        st = _pivot(ss, st, r, q, col, b)
+        degen = jnp.where(rmin <= feas_tol, degen + 1, 0)
+        bland = bland | (degen >= 2)
+        return st, degen, bland, entering(st, bland)[1]
+
+    go0 = entering(st0, jnp.zeros((), bool))[1]
+    init = (st0, jnp.zeros((), jnp.int32), jnp.zeros((), bool), go0)
+    st, _, _, go = jax.lax.while_loop(cond, body, init)
+    return st._replace(converged=~go)
+
+
+def solve_dual(ss: SiteSet, st: LPState, x: jax.Array, max_pivots: int = 100) -> LPState:
+    """Warm solve for query x from a dual-feasible basis (any optimal basis of this site set)."""
+    N = ss.A.shape[1]
+    feas_tol, piv_tol, tols = _tols(ss.A.dtype)
+    b = _rhs(x)
+    st = st._replace(xB=_mv(st.Binv, b), pivots=jnp.zeros((), jnp.int32))
+
+    def leaving(st, bland):
+        neg = st.xB < -feas_tol
+        r_bland = jnp.argmin(jnp.where(neg, st.basis, jnp.iinfo(jnp.int32).max))
+        return jnp.where(bland, r_bland, jnp.argmin(st.xB)), jnp.any(neg)
+
+    def cond(c):
+        st, _, _, go = c
+        return go & (st.pivots < max_pivots)
+
+    def body(c):
+        st, degen, bland, _ = c
+        r, _ = leaving(st, bland)
+        alpha = _vm(st.Binv[r], ss.A)
+        elig = ss.allowed & ~_basic_mask(st, N) & (alpha < -piv_tol)
+        ratios = _lex_clamp(st.D, tols) / jnp.where(elig, -alpha, 1.0)
+        q = _lex_argmin(ratios, elig, tols, bland)
+        ok = jnp.any(elig)  # always true for x in the cube: virtual vertices keep it feasible
+        col = _mv(st.Binv, ss.A[:, q])
+        new = _pivot(ss, st, r, q, col, b)
+        st = jax.tree.map(lambda a, o: jnp.where(ok, a, o), new, st)
+        flat = jnp.all(ratios[:, q] <= jnp.asarray(tols, ratios.dtype))
+        degen = jnp.where(flat, degen + 1, 0)
+        bland = bland | (degen >= 2)
+        return st, degen, bland, ok & leaving(st, bland)[1]
+
+    init = (st, jnp.zeros((), jnp.int32), jnp.zeros((), bool), leaving(st, jnp.zeros((), bool))[1])
+    st, _, _, go = jax.lax.while_loop(cond, body, init)
+    return st._replace(converged=~go)
+
+
+def weights(ss: SiteSet, st: LPState, x: jax.Array) -> jax.Array:
+    """Memberships (K,) of query x from its optimal basis: real weights, renormalised, duplicates
+    shared equally. Differentiable in x (the basis is held fixed)."""
+    return _weights(ss, st.basis, st.Binv, x)
+
+
+def _weights(ss: SiteSet, basis, Binv, x):
+    K = ss.rep.shape[0]
+    b = _rhs(x)
+    Binv = jax.lax.stop_gradient(Binv)
+    # One step of iterative refinement: cheap, and it removes the drift of the updated inverse.
+    xB = _mv(Binv, b)
+    xB = xB + _mv(Binv, b - _mv(ss.A[:, basis], xB))
+    w = jnp.where(basis < K, jnp.maximum(xB, 0.0), 0.0)
+    # One-hot sums rather than a scatter: scatters are slow under vmap on XLA:CPU.
+    mu = jnp.sum(jnp.where(basis[None, :] == jnp.arange(K)[:, None], w[None, :], 0.0), axis=1)
+    mu = mu / jnp.maximum(jnp.sum(mu), jnp.finfo(w.dtype).tiny)
+    return mu[ss.rep] * ss.share
+
+
+def build_anchors(ss: SiteSet, sites: jax.Array, active: jax.Array) -> Anchors:
+    """One anchor per active site, pulled slightly towards the sites' centroid, solved cold."""
+    active = active.astype(bool)
+    w = active.astype(sites.dtype)
+    centroid = (w @ sites) / jnp.maximum(jnp.sum(w), 1.0)
+    # Inside the hull (a convex combination), off every face generically, close to its site.
+    points = 0.93 * sites + 0.07 * centroid
+    states = jax.vmap(lambda p: solve_primal(ss, p))(points)
+    return Anchors(points=points, valid=active & states.converged, states=states)
+
+
+def solve_from_anchors(ss: SiteSet, anchors: Anchors, x: jax.Array, max_pivots: int = 100) -> LPState:
+    """Cold solve of one query: dual simplex from the nearest anchor's basis."""
+    d = jnp.sum((anchors.points - x) ** 2, axis=1)
+    i = jnp.argmin(jnp.where(anchors.valid, d, jnp.inf))
+    start = jax.tree.map(lambda a: a[i], anchors.states)
+    st = solve_dual(ss, start, x, max_pivots)
+    # Without a valid anchor (fewer than n + 1 sites, say) fall back to the primal method.
+    return jax.lax.cond(jnp.any(anchors.valid), lambda: st, lambda: solve_primal(ss, x))
+
+
+def membership_info(sites, active, x, *, chunk: int = 1024):
+    """Like :func:`membership`, also returning :class:`Info` (convergence flag, pivot counts)."""
+    sites, active, x = _check(sites, active, x)
+    n = sites.shape[1]
+    ss = build(sites, active)
+    anchors = build_anchors(ss, sites, active)
+    batch = x.shape[:-1]
+    flat = x.reshape((-1, n))
+
+    def one(q):
+        st = solve_from_anchors(ss, anchors, q)
+        return weights(ss, st, q), st.converged, st.pivots
+
+    if flat.shape[0] > chunk:
+        mu, conv, piv = jax.lax.map(one, flat, batch_size=chunk)
+    else:
+        mu, conv, piv = jax.vmap(one)(flat)
+    K = sites.shape[0]
+    return mu.reshape(batch + (K,)), Info(conv.reshape(batch), piv.reshape(batch))
+
+
+def membership(sites, active, x, *, chunk: int = 1024):
+    """Memberships of queries ``x`` in the rules whose sites are ``sites``.
+
+    Args:
+      sites: (K, n) site coordinates in the unit cube ``[0, 1]^n``. K is a capacity.
+      active: (K,) bool mask; inactive sites get membership exactly 0.
+      x: (..., n) queries. Coordinates are clipped to the unit cube first.
+      chunk: queries solved together per step of ``lax.map`` for large batches.
+
+    Returns:
+      (..., K) memberships: non-negative, summing to 1, 1 at a site's own position. Inside the
+      convex hull of the active sites they are the barycentric coordinates in the (perturbed,
+      see module docstring) Delaunay simplex containing the query. Outside the hull the query is
+      written with the fewest possible weight on the bounding simplex's virtual vertices, and the
+      real-site part of that combination is renormalised to sum to 1: a continuous extension
+      that reduces to the hull's own memberships on its boundary.
+
+    Example:
+      >>> import jax.numpy as jnp
+      >>> sites = jnp.array([[0., 0.], [1., 0.], [0., 1.], [1., 1.]])
+      >>> mu = membership(sites, jnp.ones(4, bool), jnp.array([0.25, 0.25]))
+      >>> float(mu.sum())
+      1.0
+    """
+    return membership_info(sites, active, x, chunk=chunk)[0]
+
+
+def _check(sites, active, x):
+    """Shape, dtype and finiteness checks at the public API (value checks outside jit only)."""
+    sites = jnp.asarray(sites)
+    if not jnp.issubdtype(sites.dtype, jnp.floating):
+        sites = sites.astype(jnp.result_type(float))
+    x = jnp.asarray(x, sites.dtype)
+    active = jnp.asarray(active)
+    if sites.ndim != 2:
+        raise ValueError(f"sites must have shape (K, n), got {sites.shape}")
+    K, n = sites.shape
+    if n < 1 or K < 1:
+        raise ValueError(f"sites must have shape (K, n) with K, n >= 1, got {sites.shape}")
+    if active.shape != (K,):
+        raise ValueError(f"active must have shape ({K},) to match sites {sites.shape}, got {active.shape}")
+    if x.ndim < 1 or x.shape[-1] != n:
+        raise ValueError(f"x must have shape (..., {n}) to match sites {sites.shape}, got {x.shape}")
+    for name, arr in (("sites", sites), ("x", x)):
+        if not isinstance(arr, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(arr))):
+            raise ValueError(f"{name} contains NaN or inf")
+    if not isinstance(sites, jax.core.Tracer):
+        if bool(jnp.any((sites < 0) | (sites > 1))):
+            raise ValueError("sites must lie in the unit cube [0, 1]^n (normalise inputs first)")
+    return sites, active.astype(bool), x
+
+
+def track(ss: SiteSet, st: LPState, xs: jax.Array, block: int = 32):
+    """Warm-started memberships along a known sequence of queries xs (T, n), one site set.
+
+    Consecutive queries of a smooth trajectory mostly share their Delaunay simplex, so rather
+    than stepping one query at a time we test a whole block of queries against the current
+    basis at once, keep it for the leading run of feasible queries and dual-pivot only at the
+    first query that leaves the simplex. A block then costs (basis changes + 1) sequential
+    iterations instead of ``block``. The basis inverse is rebuilt from scratch at every block
+    start so rounding cannot drift over long trajectories.
+
+    Args:
+      ss: prepared site set (:func:`build`).
+      st: an optimal basis of this site set, e.g. ``solve_primal(ss, xs[0])``.
+      xs: (T, n) queries.
+      block: queries tested together.
+
+    Returns:
+      (mu (T, K), final LPState, Info with per-step converged/pivots (T,)).
+    """
+    T, n = xs.shape
+    R = max(1, min(block, T))
+    pad = (-T) % R
+    xs_p = jnp.concatenate([xs, jnp.broadcast_to(xs[-1:], (pad, n))]) if pad else xs
+    feas_tol = _tols(ss.A.dtype)[0]
+    steps = jnp.arange(R)
+
+    def one_block(st, xb):
+        st = refactor(ss, st.basis, xb[0])
+        b_all = jax.vmap(_rhs)(xb)  # (R, n+1)
+
+        def cond(c):
+            return c[1] < R
+
+        def body(c):
+            st, t0, bases, Binvs, conv, piv = c
+            xB_all = jnp.sum(st.Binv[None] * b_all[:, None, :], axis=-1)  # (R, n+1)
+            bad = jnp.any(xB_all < -feas_tol, axis=1) & (steps >= t0)
+            t_bad = jnp.where(jnp.any(bad), jnp.argmax(bad), R)
+            keep = (steps >= t0) & (steps < t_bad)
+            bases = jnp.where(keep[:, None], st.basis, bases)
+            Binvs = jnp.where(keep[:, None, None], st.Binv, Binvs)
+            tb = jnp.minimum(t_bad, R - 1)
+            new = solve_dual(ss, st, xb[tb])
+            hit = (steps == tb) & (t_bad < R)
+            bases = jnp.where(hit[:, None], new.basis, bases)
+            Binvs = jnp.where(hit[:, None, None], new.Binv, Binvs)
+            conv = jnp.where(hit, new.converged, conv)
+            piv = jnp.where(hit, new.pivots, piv)
+            st = jax.tree.map(lambda a, o: jnp.where(t_bad < R, a, o), new, st)
+            return st, t_bad + 1, bases, Binvs, conv, piv
+
+        m = st.basis.shape[0]
+        init = (st, jnp.zeros((), jnp.int32), jnp.zeros((R, m), jnp.int32), jnp.zeros((R, m, m), st.Binv.dtype),
+                jnp.ones((R,), bool), jnp.zeros((R,), jnp.int32))
+        st, _, bases, Binvs, conv, piv = jax.lax.while_loop(cond, body, init)
+        mu = jax.vmap(lambda bs, Bi, x: _weights(ss, bs, Bi, x))(bases, Binvs, xb)
+        return st, (mu, conv, piv)
+
+    st, (mu, conv, piv) = jax.lax.scan(one_block, st, xs_p.reshape((-1, R, n)))
+    K = ss.rep.shape[0]
+    mu, conv, piv = mu.reshape((-1, K))[:T], conv.reshape(-1)[:T], piv.reshape(-1)[:T]
+    return mu, st, Info(conv, piv)
+
+
+def membership_trajectory(sites, active, xs, *, block: int = 32):
+    """Memberships (T, K) along a trajectory xs (T, n), warm-started step to step.
+
+    Gives the same memberships as :func:`membership` on each query, faster on smooth
+    trajectories. Returns (mu, Info).
+    """
+    sites, active, xs = _check(sites, active, xs)
+    if xs.ndim != 2:
+        raise ValueError(f"xs must have shape (T, n), got {xs.shape}")
+    ss = build(sites, active)
+    st0 = solve_primal(ss, xs[0])
+    mu, _, info = track(ss, st0, xs, block)
+    return mu, info
