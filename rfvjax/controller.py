@@ -15,11 +15,12 @@ Conventions (the paper writes both ``v:y`` and ``y:v``):
   Table 3 (``v1, v2`` motors, then ``y1``).
 * Consequents act on the *normalised* input ``I``; column 0 of a coefficient row is the
   constant term ``a_k0``.
-* External inputs are mapped from ``[input_low, input_high]`` to [0, 1]. Internal values are
-  mapped from ``[internal_low, internal_high]`` (default [0, 1]) and then **clipped** to [0, 1]
-  before they re-enter: an internal unit can never drive the query out of the domain, and a
-  value fed back outside its bounds acts exactly like the nearest bound. The raw (unclipped)
-  value is what the rollout reports as the internal trace.
+* External inputs are mapped from ``[input_low, input_high]`` to [0, 1]; internal values from
+  ``[internal_low, internal_high]`` (default [0, 1]). Both are then **clipped** to [0, 1], for
+  the memberships and the consequents alike: an internal unit can never drive the query out
+  of the domain, a value outside its bounds acts exactly like the nearest bound, and outputs
+  never extrapolate beyond what the rules cover. The raw (unclipped) internal value is what
+  the rollout reports as the internal trace.
 """
 
 from __future__ import annotations
@@ -110,7 +111,7 @@ def normalize_inputs(spec: ControllerSpec, x: jax.Array, h: jax.Array) -> jax.Ar
     dt = x.dtype if spec.n_inputs else h.dtype
     lo, hi = jnp.asarray(spec.input_low, dt), jnp.asarray(spec.input_high, dt)
     ilo, ihi = jnp.asarray(spec.internal_low, dt), jnp.asarray(spec.internal_high, dt)
-    xn = (x - lo) / (hi - lo)
+    xn = jnp.clip((x - lo) / (hi - lo), 0.0, 1.0)
     hn = jnp.clip((h - ilo) / (ihi - ilo), 0.0, 1.0)
     return jnp.concatenate([xn, hn])
 

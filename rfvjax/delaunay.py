@@ -37,6 +37,7 @@ Everything here is pure and traceable; jit and vmap are the caller's.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -91,7 +92,7 @@ def _perturbation_matrix(n: int) -> np.ndarray:
 class SiteSet(NamedTuple):
     """One site set prepared for the LP. Columns: K real sites, then n + 1 virtual vertices."""
 
-    A: jax.Array  # (n+1, N) float: columns [p; 1], N = K + n + 1
+    A: jax.Array  # (n+1, N) float: columns [p - 1/2; 1], N = K + n + 1
     C: jax.Array  # (3, N) float: lexicographic costs: virtual weight, lifting, tie-break
     allowed: jax.Array  # (N,) bool: may enter the basis (active, not a later duplicate)
     rep: jax.Array  # (K,) int32: index of the first identical active site
@@ -148,7 +149,10 @@ def build(sites: jax.Array, active: jax.Array) -> SiteSet:
     dtype = sites.dtype
     active = active.astype(bool)
     pts = jnp.concatenate([sites, _virtual_vertices(n, dtype)], axis=0)  # (N, n)
-    A = jnp.concatenate([pts.T, jnp.ones((1, K + n + 1), dtype)], axis=0)
+    # Coordinates centred on the cube's centre: the LP is the same, but the basis matrices are
+    # far better conditioned (the all-ones row is then nearly orthogonal to the others), which
+    # is what float32 accuracy hinges on for flat simplices.
+    A = jnp.concatenate([pts.T - 0.5, jnp.ones((1, K + n + 1), dtype)], axis=0)
     # Lifting centred on the cube's centre: no reduced cost changes (the difference is affine)
     # but magnitudes, hence float32 rounding, stay small. The third level is a symbolic
     # perturbation of the lifting: it only decides exact (within tolerance) ties, so it never
@@ -174,7 +178,7 @@ def build(sites: jax.Array, active: jax.Array) -> SiteSet:
 
 def _rhs(x: jax.Array) -> jax.Array:
     x = jnp.clip(x, 0.0, 1.0)  # the domain is the unit cube; sites live in it too
-    return jnp.concatenate([x, jnp.ones((1,), x.dtype)])
+    return jnp.concatenate([x - 0.5, jnp.ones((1,), x.dtype)])
 
 
 def _clean(ss: SiteSet, basis, D):
@@ -387,6 +391,12 @@ def solve_from_anchors(ss: SiteSet, anchors: Anchors, x: jax.Array, max_pivots: 
 def membership_info(sites, active, x, *, chunk: int = 1024):
     """Like :func:`membership`, also returning :class:`Info` (convergence flag, pivot counts)."""
     sites, active, x = _check(sites, active, x)
+    return _membership_info(sites, active, x, chunk)
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _membership_info(sites, active, x, chunk):
+    # Jitted here so that eager callers compile once per shape; inside a caller's jit it inlines.
     n = sites.shape[1]
     ss = build(sites, active)
     anchors = build_anchors(ss, sites, active)
@@ -530,7 +540,11 @@ def membership_trajectory(sites, active, xs, *, block: int = 32):
     sites, active, xs = _check(sites, active, xs)
     if xs.ndim != 2:
         raise ValueError(f"xs must have shape (T, n), got {xs.shape}")
+    return _membership_trajectory(sites, active, xs, block)
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _membership_trajectory(sites, active, xs, block):
     ss = build(sites, active)
-    st0 = solve_primal(ss, xs[0])
-    mu, _, info = track(ss, st0, xs, block)
+    mu, _, info = track(ss, solve_primal(ss, xs[0]), xs, block)
     return mu, info

@@ -120,13 +120,15 @@ def plot_sites_2d(sites, active=None, ax=None, labels=True, voronoi=True, title=
     """
     sites, idx = _active_sites(sites, active)
     fig, ax = _new_ax(ax, figsize=(4.8, 4.8))
-    pts, rep = _unique(sites[idx])
+    pts, _ = _unique(sites[idx])
     if voronoi:
         for a, b in _voronoi_edges(pts):
             ax.plot([a[0], b[0]], [a[1], b[1]], color="tab:blue", lw=0.8, ls="--", alpha=0.6)
     tri = _triangulation(pts)
     if tri is not None:
         ax.triplot(tri, **_EDGE)
+    elif len(pts) >= 2:  # collinear sites: the "triangulation" is a chain of segments
+        ax.plot(*pts[np.lexsort(pts.T[::-1])].T, **_EDGE)
     ax.scatter(sites[idx, 0], sites[idx, 1], s=30, color="tab:red", zorder=3, label="sites")
     if labels:
         for k in idx:
@@ -200,14 +202,17 @@ def plot_membership_surface(sites, active, k, resolution=101, ax=None, cmap="vir
                linestyles=":", alpha=0.8)
 
     pts = sites_np[idx]
-    tri = _triangulation(pts)
-    model = _model_triangles(mu.reshape(-1, K)[:, idx], np.arange(len(idx)))
+    upts, rep = _unique(pts)  # duplicate sites share one vertex (and split its weight)
+    tri = _triangulation(upts)
+    model = _model_triangles(mu.reshape(-1, K)[:, idx[rep]], np.arange(len(rep)))
     if len(model):
         qhull = set() if tri is None else {tuple(sorted(t)) for t in tri.triangles}
         if not {tuple(t) for t in model} <= qhull:
-            tri = _triangulation(pts, model)
+            tri = _triangulation(upts, model)
     if tri is not None:
         ax.triplot(tri, color="w", lw=1.0)
+    elif len(upts) >= 2:
+        ax.plot(*upts[np.lexsort(upts.T[::-1])].T, color="w", lw=1.0)
     ax.scatter(pts[:, 0], pts[:, 1], s=18, color="w", edgecolors="k", zorder=3)
     if mask[k]:
         ax.scatter([sites_np[k, 0]], [sites_np[k, 1]], s=60, color="tab:red", edgecolors="k", zorder=4)
@@ -224,7 +229,8 @@ def _as_2d(a, name):
     return a
 
 
-def plot_rollout(ys, hs=None, ref=None, ax=None, labels: Sequence[str] | None = None, t=None, title=None):
+def plot_rollout(ys, hs=None, ref=None, ax=None, labels: Sequence[str] | None = None, t=None, title=None,
+                 ref_label="reference"):
     """Time series of a rollout: outputs, optional reference, internal units on a second axes.
 
     Args:
@@ -236,6 +242,8 @@ def plot_rollout(ys, hs=None, ref=None, ax=None, labels: Sequence[str] | None = 
       labels: names for the m outputs, optionally followed by r names for the internal units
         (defaults ``y1..ym``, ``h1..hr``).
       t: optional (T,) time values (default: step index).
+      title: optional title of the outputs' axes.
+      ref_label: legend entry of the reference curve(s).
 
     Returns:
       The Figure.
@@ -272,7 +280,7 @@ def plot_rollout(ys, hs=None, ref=None, ax=None, labels: Sequence[str] | None = 
         single = ref.shape[1] == 1
         for i in range(ref.shape[1]):
             ax.plot(t, ref[:, i], ls="--", lw=1.2, color="k" if single else f"C{i}",
-                    label="reference" if single else f"reference {names[i] if i < m else i + 1}")
+                    label=ref_label if single else f"{ref_label} {names[i] if i < m else i + 1}")
     ax.set_ylabel("output")
     ax.grid(alpha=0.3)
     if hax is not None:

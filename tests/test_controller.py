@@ -1,0 +1,124 @@
+"""Recurrent TS inference against a plain Python loop over scipy memberships."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import scipy_membership
+from rfvjax import controller as C
+from rfvjax import rules
+
+SPEC = C.ControllerSpec(n_inputs=2, n_outputs=1, n_internal=1, capacity=12, input_low=(-2.0, 0.0), input_high=(2.0, 1.0))
+_rollout = jax.jit(lambda ctrl, xs, h0: C.rollout(SPEC, ctrl, xs, h0))
+
+
+def _random_controller(rng, n_rules=11, jitter=0.0):
+    K, n, o = SPEC.capacity, SPEC.n_rule_inputs, SPEC.n_rule_outputs
+    sites = np.zeros((K, n))
+    corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1])).reshape(3, -1).T.astype(float)
+    # Jittered corners are in general position (exact cube corners are co-spherical, and scipy
+    # may split their ties differently) and their hull still covers [jitter, 1 - jitter]^3.
+    corners = np.abs(corners - rng.uniform(0, jitter, corners.shape))
+    sites[:n_rules] = np.vstack([corners, rng.random((n_rules - 8, n))])
+    coeffs = rng.normal(size=(K, o, n + 1)) * 0.5
+    # Internal unit: h' = 0.5 + small terms, so the recurrent query stays inside that hull.
+    coeffs[:, 1, 0] = 0.5
+    coeffs[:, 1, 1:] *= 0.4
+    active = np.arange(K) < n_rules
+    return C.Controller(jnp.asarray(sites, jnp.float32), jnp.asarray(coeffs, jnp.float32), jnp.asarray(active),
+                        jnp.zeros(K, bool))
+
+
+def _reference_rollout(ctrl, xs, h0):
+    """Paper eqs. 2-5 step by step in NumPy, memberships from scipy's Delaunay."""
+    sites, coeffs, active = (np.asarray(a, np.float64) for a in ctrl[:3])
+    active = active.astype(bool)
+    lo, hi = np.array(SPEC.input_low), np.array(SPEC.input_high)
+    h, ys, hs = np.array(h0, float), [], []
+    for x in xs:
+        I = np.concatenate([np.clip((x - lo) / (hi - lo), 0, 1), np.clip(h, 0, 1)])
+        mu = np.zeros(SPEC.capacity)
+        mu[active] = scipy_membership(sites[active], I[None])[0][0]
+        O = sum(mu[k] * (coeffs[k, :, 0] + coeffs[k, :, 1:] @ I) for k in range(SPEC.capacity))
+        ys.append(O[:1])
+        h = O[1:]
+        hs.append(h)
+    return np.array(ys), np.array(hs)
+
+
+def test_rollout_matches_python_loop():
+    rng = np.random.default_rng(0)
+    ctrl = _random_controller(rng, jitter=0.08)
+    T = 150
+    xs = np.c_[1.4 * np.sin(np.arange(T) / 7.0), 0.5 + 0.35 * np.cos(np.arange(T) / 11.0)]
+    ys, hs, conv = _rollout(ctrl, jnp.asarray(xs, jnp.float32), jnp.array([0.3]))
+    ys_ref, hs_ref = _reference_rollout(ctrl, xs, [0.3])
+    assert bool(np.all(conv)) and np.all(np.isfinite(ys_ref))
+    assert np.ptp(hs_ref) > 0.1  # the internal unit really moves
+    np.testing.assert_allclose(np.asarray(ys), ys_ref, atol=5e-4)
+    np.testing.assert_allclose(np.asarray(hs), hs_ref, atol=5e-4)
+
+
+def test_internal_values_are_clipped_when_fed_back():
+    rng = np.random.default_rng(5)
+    ctrl = _random_controller(rng)
+    c = np.zeros(ctrl.coeffs.shape, np.float32)
+    c[:, 0, 3] = 1.0  # y = I_h, the normalised internal input
+    c[:, 1, 0] = 3.0  # h' = 3, outside [internal_low, internal_high] = [0, 1]
+    ctrl = ctrl._replace(coeffs=jnp.asarray(c))
+    ys, hs, _ = _rollout(ctrl, jnp.zeros((5, 2)) + jnp.array([0.0, 0.5]), jnp.array([0.25]))
+    np.testing.assert_allclose(np.asarray(hs)[:, 0], 3.0, atol=1e-5)  # reported raw
+    np.testing.assert_allclose(np.asarray(ys)[:, 0], [0.25, 1, 1, 1, 1], atol=1e-5)  # fed back clipped
+
+
+def test_single_linear_consequent_is_reproduced():
+    rng = np.random.default_rng(1)
+    ctrl = _random_controller(rng)
+    a = np.array([0.2, 1.0, -0.5, 0.3])  # one linear function of I for every rule and output
+    ctrl = ctrl._replace(coeffs=jnp.broadcast_to(jnp.asarray(a, jnp.float32), ctrl.coeffs.shape))
+    xs = rng.uniform(-2, 2, (40, 2)) * np.array([1, 0.25]) + np.array([0, 0.5])
+    ys, hs, _ = _rollout(ctrl, jnp.asarray(xs, jnp.float32), jnp.array([0.5]))
+    h_prev = np.r_[0.5, np.asarray(hs)[:-1, 0]]
+    I = np.c_[(xs - [-2, 0]) / [4, 1], np.clip(h_prev, 0, 1)]
+    np.testing.assert_allclose(np.asarray(ys)[:, 0], a[0] + I @ a[1:], atol=1e-5)
+
+
+def test_population_vmap_and_gradient():
+    rng = np.random.default_rng(2)
+    pop = jax.tree.map(lambda *a: jnp.stack(a), *[_random_controller(rng) for _ in range(3)])
+    xs = jnp.asarray(rng.uniform(-1, 1, (3, 30, 2)), jnp.float32)
+    ys, hs, conv = jax.vmap(_rollout, in_axes=(0, 0, None))(pop, xs, jnp.zeros(1))
+    assert ys.shape == (3, 30, 1) and hs.shape == (3, 30, 1) and bool(conv.all())
+    for p in range(3):  # batched == one at a time
+        one = jax.tree.map(lambda a: a[p], pop)
+        np.testing.assert_allclose(np.asarray(_rollout(one, xs[p], jnp.zeros(1))[0]), np.asarray(ys[p]), atol=1e-6)
+    # The consequents are differentiable through the recurrent rollout (for optax fine-tuning).
+    one = jax.tree.map(lambda a: a[0], pop)
+    loss = lambda c: jnp.mean(C.rollout(SPEC, one._replace(coeffs=c), xs[0], jnp.zeros(1))[0] ** 2)  # noqa: E731
+    g = jax.grad(loss)(one.coeffs)
+    assert g.shape == one.coeffs.shape and bool(jnp.all(jnp.isfinite(g))) and float(jnp.abs(g).max()) > 0
+    eps = 1e-2
+    d = jnp.zeros_like(one.coeffs).at[0, 0, 0].set(eps)
+    fd = (loss(one.coeffs + d) - loss(one.coeffs - d)) / (2 * eps)
+    assert float(g[0, 0, 0]) == pytest.approx(float(fd), rel=0.05, abs=1e-4)
+
+
+def test_table3_apriori_rules_behave_as_described():
+    spec, ctrl = rules.load(rules.apriori_khepera_path())
+    assert spec.n_rule_inputs == 6 and int(ctrl.active.sum()) == 6 and bool(ctrl.frozen[:6].all())
+    # Free road, light seen -> full speed and the flag goes up; then an obstacle ahead with the
+    # flag set -> right motor only (turn left), and the flag is reset.
+    xs = jnp.array([[0, 0, 0, 0, 1.0], [0, 0, 0, 0, 0], [0, 1.0, 0, 0, 0], [0, 0, 0, 0, 0]])
+    ys, hs, _ = C.rollout(spec, ctrl, xs, jnp.zeros(1))
+    np.testing.assert_allclose(np.asarray(ys), [[1, 1], [1, 1], [0, 1], [1, 1]], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(hs)[:, 0], [1, 1, 0, 0], atol=1e-5)
+
+
+def test_spec_validation():
+    with pytest.raises(ValueError, match="input_low"):
+        C.ControllerSpec(n_inputs=2, n_outputs=1, n_internal=0, capacity=4, input_low=(0.0,), input_high=(1.0, 1.0))
+    with pytest.raises(ValueError, match="strictly below"):
+        C.ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=4, input_low=(1.0,), input_high=(1.0,))
+    with pytest.raises(ValueError, match="capacity"):
+        C.ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=0)

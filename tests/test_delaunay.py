@@ -1,0 +1,246 @@
+"""Membership against scipy.spatial.Delaunay, properties, degenerate sets, warm starts, API."""
+
+import itertools
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra import numpy as hnp
+
+from conftest import scipy_membership
+from rfvjax import delaunay
+from rfvjax.delaunay import membership, membership_info, membership_trajectory
+
+CAP = 40  # one capacity for every oracle case: fewer compilations, and padding is exercised
+Q = 2000
+_info = jax.jit(membership_info)
+
+
+def _inside_queries(rng, sites, q):
+    # Sparse Dirichlet weights spread queries over the hull, near faces and sites too.
+    return rng.dirichlet(np.full(len(sites), 0.4), q) @ sites
+
+
+def _padded(sites, cap=CAP):
+    K, n = sites.shape
+    s = np.zeros((cap, n))
+    s[:K] = sites
+    a = np.zeros(cap, bool)
+    a[:K] = True
+    return s, a
+
+
+@pytest.mark.parametrize("x64", [True, False], ids=["float64", "float32"])
+@pytest.mark.parametrize("n", [2, 3, 4, 6])
+def test_matches_scipy_delaunay(n, x64):
+    rng = np.random.default_rng(n)
+    tol = 1e-9 if x64 else 1e-4
+    with jax.enable_x64(x64):
+        dt = jnp.float64 if x64 else jnp.float32
+        for K in sorted({n + 2, 12, 25, CAP}):
+            sites = rng.random((K, n))
+            x = _inside_queries(rng, sites, Q)
+            ref, simplex = scipy_membership(sites, x)
+            s, a = _padded(sites)
+            mu, info = _info(jnp.asarray(s, dt), jnp.asarray(a), jnp.asarray(x, dt))
+            mu = np.asarray(mu, np.float64)
+            assert bool(np.all(info.converged)), "iteration cap hit"
+            assert np.all(mu[:, K:] == 0.0), "inactive sites must have membership exactly 0"
+            err = np.abs(mu[:, :K] - ref).max()
+            assert err <= tol, f"K={K}: max error {err:.2e}"
+            if x64:  # same simplex: the same vertex set carries the weight
+                assert np.array_equal(mu[:, :K] > 1e-7, ref > 1e-7)
+
+
+# ---------------------------------------------------------------- properties (hypothesis)
+N_P, K_P, Q_P = 3, 12, 32
+_prop = jax.jit(membership_info)
+
+sites_strategy = hnp.arrays(np.float64, (K_P, N_P), elements=st.floats(0, 1, width=32))
+
+
+def _check_partition(mu):
+    assert np.all(mu >= 0)
+    np.testing.assert_allclose(mu.sum(-1), 1.0, atol=2e-6)
+
+
+@settings(max_examples=30, deadline=None)
+@given(sites=sites_strategy, n_active=st.integers(N_P + 1, K_P), seed=st.integers(0, 2**31 - 1))
+def test_partition_of_unity_and_reproduction(sites, n_active, seed):
+    rng = np.random.default_rng(seed)
+    sites = np.round(sites, 3)  # coarse grid: duplicates and co-spherical sets come up naturally
+    active = np.zeros(K_P, bool)
+    active[rng.choice(K_P, n_active, replace=False)] = True
+    x = np.vstack([rng.random((Q_P // 2, N_P)), _inside_queries(rng, sites[active], Q_P // 2)])
+    mu, info = _prop(jnp.asarray(sites, jnp.float32), jnp.asarray(active), jnp.asarray(x, jnp.float32))
+    mu = np.asarray(mu, np.float64)
+    assert bool(np.all(info.converged))
+    _check_partition(mu)
+    assert np.all(mu[:, ~active] == 0)
+    # Inside the hull the memberships reproduce the query (and so any linear consequent).
+    inside = slice(Q_P // 2, None)
+    np.testing.assert_allclose(mu[inside] @ sites, x[inside], atol=2e-5)
+    f = lambda p: 0.3 + p @ np.array([1.0, -2.0, 0.5])  # noqa: E731
+    np.testing.assert_allclose(mu[inside] @ f(sites), f(x[inside]), atol=5e-5)
+
+
+@settings(max_examples=20, deadline=None)
+@given(sites=sites_strategy, seed=st.integers(0, 2**31 - 1))
+def test_one_at_own_site_and_padding_invariance(sites, seed):
+    rng = np.random.default_rng(seed)
+    sites = np.unique(np.round(sites, 3), axis=0)
+    K = len(sites)
+    if K < N_P + 1:
+        return
+    # Membership is 1 at each (distinct) site.
+    padded = np.zeros((K_P, N_P))
+    padded[:K] = sites
+    act = np.arange(K_P) < K
+    q = np.vstack([sites, rng.random((Q_P - K, N_P))])
+    # float64 here: hypothesis finds flat (lower-dimensional) hulls, where float32 cannot tell
+    # a zero-weight virtual vertex from a tiny positive one. General position float32 is
+    # covered by the scipy oracle above.
+    with jax.enable_x64(True):
+        mu, _ = _prop(jnp.asarray(padded), jnp.asarray(act), jnp.asarray(q))
+    mu = np.asarray(mu)
+    np.testing.assert_allclose(mu[np.arange(K), np.arange(K)], 1.0, atol=1e-9)
+    # Padded with holes and permuted == compact: holes hold junk that must not leak.
+    perm = rng.permutation(K_P)
+    junk = rng.random((K_P, N_P))
+    junk[perm[:K]] = sites
+    act2 = np.zeros(K_P, bool)
+    act2[perm[:K]] = True
+    # In float64: in float32, queries far outside a flat hull can see near-ties at the
+    # virtual-weight level that rounding (and hence site order) decides.
+    with jax.enable_x64(True):
+        mu1, _ = _prop(jnp.asarray(padded), jnp.asarray(act), jnp.asarray(q))
+        mu2, _ = _prop(jnp.asarray(junk), jnp.asarray(act2), jnp.asarray(q))
+    np.testing.assert_allclose(np.asarray(mu2)[:, perm[:K]], np.asarray(mu1)[:, :K], atol=1e-12)
+
+
+# ---------------------------------------------------------------- degenerate site sets
+def _degenerate_families():
+    rng = np.random.default_rng(7)
+    for n in (2, 3, 4):
+        cube = np.array(list(itertools.product([0.0, 1.0], repeat=n)))
+        yield f"cube{n}", cube
+        yield f"cube+random{n}", np.vstack([cube, rng.random((5, n))])
+    for n in (2, 3):
+        yield f"grid{n}", np.array(list(itertools.product([0.0, 0.5, 1.0], repeat=n)))
+    yield "duplicates3", np.vstack([np.eye(3), np.zeros((1, 3)), np.eye(3)[:2], rng.random((3, 3))])
+
+
+def _simplices_overlap(sites, mu):
+    """Count pairs of distinct full simplices used by queries whose interiors overlap."""
+    n = sites.shape[1]
+    simp = {tuple(np.flatnonzero(m > 1e-6)) for m in mu}
+    simp = [s for s in simp if len(s) == n + 1]
+    cents = np.array([sites[list(s)].mean(0) for s in simp])
+    bad = 0
+    for s in simp:
+        T = np.c_[sites[list(s)], np.ones(n + 1)].T
+        lam = np.linalg.solve(T, np.c_[cents, np.ones(len(cents))].T).T
+        bad += int((lam > 1e-9).all(1).sum()) - 1
+    return bad
+
+
+@pytest.mark.parametrize("name,sites", list(_degenerate_families()), ids=lambda v: v if isinstance(v, str) else "")
+def test_degenerate_sets_are_consistent_and_continuous(name, sites):
+    rng = np.random.default_rng(1)
+    K, n = sites.shape
+    s, a = _padded(sites, 32)
+    with jax.enable_x64(True):
+        # Consistency: all queries see one triangulation (no two used simplices overlap).
+        x = rng.random((Q, n))
+        mu, info = _info(jnp.asarray(s), jnp.asarray(a), jnp.asarray(x))
+        mu = np.asarray(mu)[:, :K]
+        assert bool(np.all(info.converged))
+        _check_partition(mu)
+        if not name.startswith("duplicates"):  # shared weight makes supports larger than simplices
+            assert _simplices_overlap(sites, mu) == 0
+        # Continuity along random segments across many simplex faces (and outside the hull).
+        p0, p1 = rng.random((2, 4, n))
+        t = np.linspace(0, 1, Q // 4)[:, None]
+        path = np.concatenate([(1 - t) * a0 + t * b0 for a0, b0 in zip(p0, p1)])
+        mu_p, _ = _info(jnp.asarray(s), jnp.asarray(a), jnp.asarray(path))
+        mu_p = np.asarray(mu_p).reshape(4, Q // 4, -1)
+        step = np.linalg.norm(p1 - p0, axis=1).max() / (Q // 4 - 1)
+        jump = np.abs(np.diff(mu_p, axis=1)).max()
+        assert jump < 50 * step, f"membership jumps by {jump:.3g} over a step of {step:.3g}"
+    if name.startswith(("cube", "grid")) and "random" not in name:
+        # float32 breaks the ties the same way as float64.
+        mu32, _ = _info(jnp.asarray(s, jnp.float32), jnp.asarray(a), jnp.asarray(x, jnp.float32))
+        np.testing.assert_allclose(np.asarray(mu32)[:, :K], mu, atol=1e-4)
+
+
+def test_duplicates_share_weight_equally():
+    sites = np.array([[0, 0], [1, 0], [0, 1], [1, 0], [1, 1.0]])
+    mu = np.asarray(membership(jnp.asarray(sites, jnp.float32), jnp.ones(5, bool), jnp.array([[0.9, 0.05]])))[0]
+    assert mu[1] == pytest.approx(mu[3]) and mu[1] > 0.3
+    _check_partition(mu)
+
+
+# ---------------------------------------------------------------- warm starts
+_traj = jax.jit(jax.vmap(membership_trajectory, in_axes=(0, 0, 0)))
+
+
+def test_warm_start_equals_cold_start():
+    rng = np.random.default_rng(3)
+    P, K, n, T = 3, 20, 4, 300
+    sites = rng.random((P, K, n))
+    active = rng.random((P, K)) < 0.8
+    # Smooth paths that wander in and out of the hull.
+    knots = rng.random((P, 7, n)) * 1.2 - 0.1
+    t = np.linspace(0, 6, T)
+    i = np.minimum(t.astype(int), 5)
+    f = (t - i)[None, :, None]
+    xs = (1 - f) * knots[:, i] + f * knots[:, i + 1]
+    mu_w, info = _traj(jnp.asarray(sites, jnp.float32), jnp.asarray(active), jnp.asarray(xs, jnp.float32))
+    assert bool(np.all(info.converged))
+    for p in range(P):
+        mu_c, _ = _info(jnp.asarray(sites[p], jnp.float32), jnp.asarray(active[p]), jnp.asarray(xs[p], jnp.float32))
+        np.testing.assert_allclose(np.asarray(mu_w[p]), np.asarray(mu_c), atol=2e-5)
+    assert float(np.mean(info.pivots)) < 1.0  # the point of warm starts
+
+
+# ---------------------------------------------------------------- compilation and API
+def test_no_recompile_with_new_values(caplog):
+    rng = np.random.default_rng(4)
+    f = jax.jit(membership)
+    args = lambda: (jnp.asarray(rng.random((8, 2)), jnp.float32), jnp.ones(8, bool),  # noqa: E731
+                    jnp.asarray(rng.random((5, 2)), jnp.float32))
+    f(*args()).block_until_ready()
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+        caplog.clear()
+        f(*args()).block_until_ready()
+    assert not [r for r in caplog.records if "Compiling" in r.getMessage()]
+    assert f._cache_size() == 1
+
+
+def test_bad_input_raises_clear_errors():
+    s = jnp.zeros((4, 2))
+    with pytest.raises(ValueError, match="active must have shape"):
+        membership(s, jnp.ones(3, bool), jnp.zeros(2))
+    with pytest.raises(ValueError, match=r"x must have shape \(\.\.\., 2\)"):
+        membership(s, jnp.ones(4, bool), jnp.zeros(3))
+    with pytest.raises(ValueError, match="NaN"):
+        membership(s, jnp.ones(4, bool), jnp.array([0.1, jnp.nan]))
+    with pytest.raises(ValueError, match="NaN"):
+        membership(s.at[0, 0].set(jnp.nan), jnp.ones(4, bool), jnp.zeros(2))
+    with pytest.raises(ValueError, match="unit cube"):
+        membership(s.at[0, 0].set(2.0), jnp.ones(4, bool), jnp.zeros(2))
+    with pytest.raises(ValueError, match=r"sites must have shape \(K, n\)"):
+        membership(jnp.zeros(4), jnp.ones(4, bool), jnp.zeros(2))
+
+
+def test_outside_hull_is_continuous_partition():
+    sites = jnp.array([[0.4, 0.4], [0.6, 0.4], [0.5, 0.6], [0.5, 0.45]])
+    t = jnp.linspace(0, 1, 400)[:, None]
+    path = (1 - t) * jnp.array([0.0, 0.0]) + t * jnp.array([1.0, 1.0])
+    mu = np.asarray(membership(sites, jnp.ones(4, bool), path))
+    _check_partition(mu)
+    assert np.abs(np.diff(mu, axis=0)).max() < 0.1  # steep near the hull's corners, never a jump
+    assert delaunay.Info._fields == ("converged", "pivots")
