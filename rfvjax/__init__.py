@@ -1,6 +1,20 @@
 """rfvjax: Recurrent Fuzzy Voronoi controllers in JAX (Kavka, Schoenauer, Roggero, GECCO 2005)."""
 
-from rfvjax.delaunay import membership, membership_info
+from rfvjax.controller import Controller, ControllerSpec, InferenceState, rollout, step
+from rfvjax.delaunay import membership, membership_info, membership_trajectory
+from rfvjax.rules import RuleFileError, load as load_rules, save as save_rules
 
-__all__ = ["membership", "membership_info"]
+__all__ = [
+    "Controller",
+    "ControllerSpec",
+    "InferenceState",
+    "RuleFileError",
+    "load_rules",
+    "membership",
+    "membership_info",
+    "membership_trajectory",
+    "rollout",
+    "save_rules",
+    "step",
+]
 __version__ = "0.1.0"

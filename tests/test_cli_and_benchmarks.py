@@ -1,0 +1,28 @@
+"""Smoke runs: the demo command writes its figures, the benchmark script produces its table."""
+
+import pytest
+
+from benchmarks import bench_membership
+from benchmarks._record import record, table
+from rfvjax import cli
+
+
+def test_benchmark_smoke(tmp_path):
+    header, rows, meta = bench_membership.run(K=8, n=2, Q=300, P=2, T=64, repeats=1)
+    assert len(rows) == 2 and all(len(r) == len(header) for r in rows)
+    path = tmp_path / "RESULTS.md"
+    record("smoke", table(header, rows), meta, path=path)
+    text = path.read_text()
+    assert "memberships/s" in text and "jax 0.10.2" in text
+
+
+def test_demo_writes_figures(tmp_path, capsys):
+    assert cli.main(["demo", "--out", str(tmp_path), "--rules", "3"]) == 0
+    assert (tmp_path / "membership.png").stat().st_size > 1000
+    assert (tmp_path / "rollout.png").stat().st_size > 1000
+    assert "done in" in capsys.readouterr().out
+
+
+def test_demo_rejects_bad_arguments():
+    with pytest.raises(SystemExit):
+        cli.main(["demo", "--rules", "99"])
