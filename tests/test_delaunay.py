@@ -212,12 +212,17 @@ def test_no_recompile_with_new_values(caplog):
     f = jax.jit(membership)
     args = lambda: (jnp.asarray(rng.random((8, 2)), jnp.float32), jnp.ones(8, bool),  # noqa: E731
                     jnp.asarray(rng.random((5, 2)), jnp.float32))
-    f(*args()).block_until_ready()
-    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+    for fn in (f, membership):  # a caller's jit, and the public function called eagerly
+        fn(*args()).block_until_ready()
+        with jax.log_compiles(True), caplog.at_level(logging.DEBUG):
+            caplog.clear()
+            fn(*args()).block_until_ready()
+        assert not [r for r in caplog.records if "Compiling" in r.getMessage()]
+    # The check can fail: a new shape does compile.
+    with jax.log_compiles(True), caplog.at_level(logging.DEBUG):
         caplog.clear()
-        f(*args()).block_until_ready()
-    assert not [r for r in caplog.records if "Compiling" in r.getMessage()]
-    assert f._cache_size() == 1
+        membership(jnp.zeros((9, 2)), jnp.ones(9, bool), jnp.zeros((5, 2))).block_until_ready()
+    assert [r for r in caplog.records if "Compiling" in r.getMessage()]
 
 
 def test_bad_input_raises_clear_errors():
