@@ -22,9 +22,11 @@ sites are active:
   The result is continuous, non-negative and sums to 1 over the real sites (see
   :func:`membership`).
 * Degenerate site sets are normal here (a-priori rules on unit-cube corners are co-spherical), so
-  the lifting gets a tiny quadratic perturbation ``delta * q(p)`` that depends only on a site's
-  coordinates. Every query then sees one consistent triangulation, which keeps memberships
-  continuous and makes padded and compacted site sets give identical results. Dantzig pricing
+  the lifting gets a *symbolic* perturbation: a third cost level ``q(p) = p^T Q p`` with a fixed
+  generic ``Q``, consulted only where the lifted costs tie within tolerance. It depends only on a
+  site's coordinates, so every query sees one consistent triangulation: memberships stay
+  continuous and padded and compacted site sets give identical results, while sites in general
+  position keep exactly their Delaunay triangulation. Dantzig pricing
   switches to Bland's rule after two non-improving pivots to rule out cycling. Duplicate sites
   are solved once and share their weight equally.
 * Only the right-hand side depends on ``x``, so an optimal basis for one query is dual feasible
@@ -426,8 +428,8 @@ def membership(sites, active, x, *, chunk: int = 1024):
 
     Returns:
       (..., K) memberships: non-negative, summing to 1, 1 at a site's own position. Inside the
-      convex hull of the active sites they are the barycentric coordinates in the (perturbed,
-      see module docstring) Delaunay simplex containing the query. Outside the hull the query is
+      convex hull of the active sites they are the barycentric coordinates in the Delaunay
+      simplex (ties on co-spherical sites split as the module docstring says) containing the query. Outside the hull the query is
       written with the fewest possible weight on the bounding simplex's virtual vertices, and the
       real-site part of that combination is renormalised to sum to 1: a continuous extension
       that reduces to the hull's own memberships on its boundary.
