@@ -26,6 +26,12 @@ except ImportError:  # pragma: no cover
 
 
 def scipy_membership(sites: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The SciPy baseline (also the tests' trusted reference): memberships (Q, K), NaN outside."""
+    return scipy_membership_and_simplex(sites, x)[0]
+
+
+def scipy_membership_and_simplex(sites: np.ndarray, x: np.ndarray):
+    """(memberships (Q, K), scipy's simplex index per query, -1 outside the hull)."""
     K, n = sites.shape
     tri = Delaunay(sites)
     s = tri.find_simplex(x)
@@ -35,7 +41,7 @@ def scipy_membership(sites: np.ndarray, x: np.ndarray) -> np.ndarray:
     mu = np.zeros((len(x), K))
     np.put_along_axis(mu, tri.simplices[s], bc, 1)
     mu[s < 0] = np.nan  # outside the hull: scipy has no answer
-    return mu
+    return mu, s
 
 
 def smooth_trajectories(rng, sites: np.ndarray, T: int) -> np.ndarray:

@@ -237,13 +237,17 @@ def _lex_argmin(V, mask, tols, bland):
 
 
 def _lex_negative(D, mask, tols):
-    """Columns with a lexicographically negative reduced cost, and the first level at which."""
-    neg = jnp.zeros(D.shape[1:], bool)
-    tie = mask
+    """Columns with a lexicographically negative reduced cost, as a running mask per level.
+
+    Entry ``l`` marks the columns already known to be negative after looking at levels 0..l;
+    the last entry is the full answer.
+    """
+    neg, tie, by_level = jnp.zeros(D.shape[1:], bool), mask, []
     for lvl in range(D.shape[0]):
         neg = neg | (tie & (D[lvl] < -tols[lvl]))
         tie = tie & (jnp.abs(D[lvl]) <= tols[lvl])
-    return neg
+        by_level.append(neg)
+    return by_level
 
 
 def _lex_clamp(D, tols):
@@ -278,9 +282,10 @@ def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200) -> LPState:
 
     def entering(st, bland):
         ok = ss.allowed & ~_basic_mask(st, N)
-        neg = _lex_negative(st.D, ok, tols)
+        by_level = _lex_negative(st.D, ok, tols)
+        neg = by_level[-1]
         # Dantzig: the most negative price at the first level where some price is negative.
-        level_any = [jnp.any(_lex_negative(st.D[: l + 1], ok, tols)) for l in range(st.D.shape[0])]
+        level_any = [jnp.any(m) for m in by_level]
         q = jnp.argmin(jnp.where(neg, st.D[-1], jnp.inf))
         for lvl in reversed(range(st.D.shape[0] - 1)):
             q = jnp.where(level_any[lvl], jnp.argmin(jnp.where(neg, st.D[lvl], jnp.inf)), q)
@@ -429,10 +434,11 @@ def membership(sites, active, x, *, chunk: int = 1024):
     Returns:
       (..., K) memberships: non-negative, summing to 1, 1 at a site's own position. Inside the
       convex hull of the active sites they are the barycentric coordinates in the Delaunay
-      simplex (ties on co-spherical sites split as the module docstring says) containing the query. Outside the hull the query is
-      written with the fewest possible weight on the bounding simplex's virtual vertices, and the
-      real-site part of that combination is renormalised to sum to 1: a continuous extension
-      that reduces to the hull's own memberships on its boundary.
+      simplex containing the query (ties on co-spherical sites are split as the module
+      docstring says). Outside the hull the query is written with the least possible weight on
+      the bounding simplex's virtual vertices, and the real-site part of that combination is
+      renormalised to sum to 1: a continuous extension that reduces to the hull's own
+      memberships on its boundary.
 
     Example:
       >>> import jax.numpy as jnp
