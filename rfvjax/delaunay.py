@@ -118,6 +118,7 @@ class Anchors(NamedTuple):
     points: jax.Array  # (K, n)
     valid: jax.Array  # (K,) bool
     states: LPState  # batched over K
+    tableaux: jax.Array  # (K, n+1, N) Binv A of each anchor basis
 
 
 class Info(NamedTuple):
@@ -271,8 +272,12 @@ def _basic_mask(st: LPState, N: int):
     return _is_basic(st.basis, N)
 
 
-def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200) -> LPState:
-    """Cold solve from the all-virtual basis (always primal feasible for x in the cube)."""
+def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200, enabled=True) -> LPState:
+    """Cold solve from the all-virtual basis (always primal feasible for x in the cube).
+
+    ``enabled=False`` (a traced bool is fine) returns the starting basis without pivoting: under
+    vmap this makes the solver a fallback that costs nothing on lanes that do not need it.
+    """
     n = ss.A.shape[0] - 1
     K = ss.rep.shape[0]
     N = ss.A.shape[1]
@@ -311,7 +316,7 @@ def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200) -> LPState:
         bland = bland | (degen >= 2)
         return st, degen, bland, entering(st, bland)[1]
 
-    go0 = entering(st0, jnp.zeros((), bool))[1]
+    go0 = entering(st0, jnp.zeros((), bool))[1] & enabled
     init = (st0, jnp.zeros((), jnp.int32), jnp.zeros((), bool), go0)
     st, _, _, go = jax.lax.while_loop(cond, body, init)
     return st._replace(converged=~go)
@@ -351,7 +356,9 @@ def solve_dual(ss: SiteSet, st: LPState, x: jax.Array, max_pivots: int = 100) ->
 
     init = (st, jnp.zeros((), jnp.int32), jnp.zeros((), bool), leaving(st, jnp.zeros((), bool))[1])
     st, _, _, go = jax.lax.while_loop(cond, body, init)
-    return st._replace(converged=~go)
+    # Converged means primal feasible: a lane can also stop because no column may enter, which
+    # exact arithmetic rules out but rounding on flat site sets does not.
+    return st._replace(converged=~go & jnp.all(st.xB >= -feas_tol))
 
 
 def weights(ss: SiteSet, st: LPState, x: jax.Array) -> jax.Array:
@@ -381,18 +388,151 @@ def build_anchors(ss: SiteSet, sites: jax.Array, active: jax.Array) -> Anchors:
     centroid = (w @ sites) / jnp.maximum(jnp.sum(w), 1.0)
     # Inside the hull (a convex combination), off every face generically, close to its site.
     points = 0.93 * sites + 0.07 * centroid
-    states = jax.vmap(lambda p: solve_primal(ss, p))(points)
-    return Anchors(points=points, valid=active & states.converged, states=states)
+    solved = jax.vmap(lambda p: solve_primal(ss, p))(points)
+    states = jax.vmap(lambda bs, p: refactor(ss, bs, p))(solved.basis, points)  # exact prices
+    tableaux = jax.vmap(lambda Bi: _mm(Bi, ss.A))(states.Binv)
+    return Anchors(points=points, valid=active & solved.converged, states=states, tableaux=tableaux)
 
 
-def solve_from_anchors(ss: SiteSet, anchors: Anchors, x: jax.Array, max_pivots: int = 100) -> LPState:
-    """Cold solve of one query: dual simplex from the nearest anchor's basis."""
+class _Tableau(NamedTuple):
+    """Carry of the fast dual simplex on the tableau ``T = Binv A`` (see :func:`solve_from_anchors`)."""
+
+    basis: jax.Array  # (n+1,) int32
+    T: jax.Array  # (n+1, N)
+    xB: jax.Array  # (n+1,)
+    D: jax.Array  # (3, N)
+    pivots: jax.Array  # () int32; set to the cap when a lane gets stuck
+    degen: jax.Array  # () int32 consecutive non-improving pivots
+    bland: jax.Array  # () bool
+
+
+def _virtual_inverse(ss: SiteSet):
+    # The virtual vertices' columns of the tableau are Binv V, so Binv = (Binv V) V^-1.
+    m = ss.A.shape[0]
+    return jnp.linalg.inv(ss.A[:, -m:])
+
+
+def _tableau_start(ss: SiteSet, anchors: Anchors, x) -> tuple[_Tableau, LPState]:
     d = jnp.sum((anchors.points - x) ** 2, axis=1)
     i = jnp.argmin(jnp.where(anchors.valid, d, jnp.inf))
     start = jax.tree.map(lambda a: a[i], anchors.states)
-    st = solve_dual(ss, start, x, max_pivots)
+    T = anchors.tableaux[i]
+    m = start.basis.shape[0]
+    xB = _mv(_mm(T[:, -m:], _virtual_inverse(ss)), _rhs(x))
+    z = jnp.zeros((), jnp.int32)
+    return _Tableau(start.basis, T, xB, start.D, z, z, jnp.zeros((), bool)), start
+
+
+def _tableau_run(ss: SiteSet, tab: _Tableau, cap: int) -> _Tableau:
+    """Dual simplex pivots with rank-1 tableau updates only, until feasible or ``cap`` pivots.
+
+    No inverse refresh and no price recompute: cheap, but it may drift in float32, so
+    :func:`_tableau_finish` verifies the result with exact prices.
+    """
+    N = ss.A.shape[1]
+    m = tab.basis.shape[0]
+    feas_tol, piv_tol, tols = _tols(ss.A.dtype)
+    eye = jnp.eye(m, dtype=tab.T.dtype)
+
+    def cond(t):
+        return jnp.any(t.xB < -feas_tol) & (t.pivots < cap)
+
+    def body(t):
+        neg = t.xB < -feas_tol
+        r = jnp.where(t.bland, jnp.argmin(jnp.where(neg, t.basis, jnp.iinfo(jnp.int32).max)), jnp.argmin(t.xB))
+        alpha = t.T[r]
+        elig = ss.allowed & ~_is_basic(t.basis, N) & (alpha < -piv_tol)
+        ratios = _lex_clamp(t.D, tols) / jnp.where(elig, -alpha, 1.0)
+        q = _lex_argmin(ratios, elig, tols, t.bland)
+        col = t.T[:, q]
+        ok = jnp.any(elig)
+        # A lane with no eligible column is stuck: it stops at the cap and the verifier redoes it
+        # (its tableau may then hold garbage; the verifier never trusts it).
+        p = jnp.where(ok, col[r], 1.0)
+        u = (col - eye[r]) / p
+        flat = jnp.all(ratios[:, q] <= jnp.asarray(tols, ratios.dtype))
+        degen = jnp.where(flat, t.degen + 1, 0)
+        new = _Tableau(
+            basis=jnp.where(jnp.arange(m) == r, q, t.basis).astype(jnp.int32),
+            T=t.T - u[:, None] * alpha[None, :],
+            xB=t.xB - u * t.xB[r],
+            D=t.D - (t.D[:, q] / p)[:, None] * alpha[None, :],
+            pivots=jnp.where(ok, t.pivots + 1, _MAX_DUAL_PIVOTS),
+            degen=degen,
+            bland=t.bland | (degen >= 2),
+        )
+        return new
+
+    return jax.lax.while_loop(cond, body, tab)
+
+
+def _tableau_finish(ss: SiteSet, tab: _Tableau, start: LPState, x) -> LPState:
+    """Re-prices the tableau's basis exactly; lanes that are not optimal are redone carefully."""
+    N = ss.A.shape[1]
+    m = tab.basis.shape[0]
+    feas_tol, _, tols = _tols(ss.A.dtype)
+    b = _rhs(x)
+    Binv = _mm(tab.T[:, -m:], _virtual_inverse(ss))
+    B = ss.A[:, tab.basis]
+    Binv = _mm(Binv, 2.0 * jnp.eye(m, dtype=B.dtype) - _mm(B, Binv))
+    D = _clean(ss, tab.basis, ss.C - _mm(_mm(ss.C[:, tab.basis], Binv), ss.A))
+    xB = _mv(Binv, b)
+    dual_ok = ~jnp.any(_lex_negative(D, ss.allowed & ~_is_basic(tab.basis, N), tols)[-1])
+    optimal = jnp.all(xB >= -feas_tol) & dual_ok & (tab.pivots < _MAX_DUAL_PIVOTS)
+    fast = LPState(tab.basis, Binv, xB, D, jnp.ones((), bool), tab.pivots)
+    retry = jax.tree.map(lambda f, a: jnp.where(optimal, f, a), fast, start)
+    st = solve_dual(ss, retry, x)  # no pivot at all for lanes already optimal
+    return st._replace(pivots=jnp.where(optimal, tab.pivots, tab.pivots + st.pivots))
+
+
+def _primal_fallback(ss: SiteSet, st: LPState, x) -> LPState:
+    """Last resort for a lane the dual method could not finish: the primal method from scratch."""
+    cold = solve_primal(ss, x, enabled=~st.converged)
+    out = jax.tree.map(lambda c, d: jnp.where(st.converged, d, c), cold, st)
+    return out._replace(pivots=jnp.where(st.converged, st.pivots, st.pivots + cold.pivots))
+
+
+_MAX_DUAL_PIVOTS = 100
+
+
+def solve_from_anchors(ss: SiteSet, anchors: Anchors, x: jax.Array) -> LPState:
+    """Cold solve of one query: dual simplex from the nearest anchor's basis.
+
+    A cheap tableau pass does the pivots; its basis is then re-priced exactly (fresh inverse,
+    fresh reduced costs) and accepted only if it is optimal by the same tests as
+    :func:`solve_dual`. Lanes that fail (drift, iteration cap) are solved again from the anchor
+    with the careful method, so results are those of :func:`solve_dual` either way.
+    """
+    tab, start = _tableau_start(ss, anchors, x)
+    st = _tableau_finish(ss, _tableau_run(ss, tab, _MAX_DUAL_PIVOTS), start, x)
+    st = jax.lax.cond(st.converged, lambda: st, lambda: _primal_fallback(ss, st, x))
     # Without a valid anchor (fewer than n + 1 sites, say) fall back to the primal method.
     return jax.lax.cond(jnp.any(anchors.valid), lambda: st, lambda: solve_primal(ss, x))
+
+
+def _solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 5) -> LPState:
+    """:func:`solve_from_anchors` for a chunk of queries, without lock-step waste.
+
+    Under vmap every lane runs until the slowest is done (up to ~12 pivots where the mean is
+    ~3). So all lanes get ``first_cap`` pivots, then the few unfinished ones are gathered into
+    a quarter-size batch that runs to the end, and scattered back. Lanes beyond that batch are
+    caught by the verifier, so the result never depends on the compaction.
+    """
+    Q = qs.shape[0]
+    tab, start = jax.vmap(lambda q: _tableau_start(ss, anchors, q))(qs)
+    tab = jax.vmap(lambda t: _tableau_run(ss, t, first_cap))(tab)
+    feas_tol = _tols(ss.A.dtype)[0]
+    todo = jnp.any(tab.xB < -feas_tol, axis=1) & (tab.pivots < _MAX_DUAL_PIVOTS)
+    M = max(1, Q // 4)
+    idx = jnp.argsort(~todo)[:M]  # unfinished lanes first
+    rest = jax.vmap(lambda t: _tableau_run(ss, t, _MAX_DUAL_PIVOTS))(jax.tree.map(lambda a: a[idx], tab))
+    tab = jax.tree.map(lambda a, r: a.at[idx].set(r), tab, rest)
+    st = jax.vmap(lambda t, s0, q: _tableau_finish(ss, t, s0, q))(tab, start, qs)
+    # Chunk-level branch: the fallback's set-up is only paid by chunks that need it.
+    fallback = jax.vmap(lambda s, q: _primal_fallback(ss, s, q))
+    st = jax.lax.cond(jnp.all(st.converged), lambda: st, lambda: fallback(st, qs))
+    primal = lambda: jax.vmap(lambda q: solve_primal(ss, q))(qs)  # noqa: E731
+    return jax.lax.cond(jnp.any(anchors.valid), lambda: st, primal)
 
 
 def membership_info(sites, active, x, *, chunk: int = 1024):
@@ -410,14 +550,18 @@ def _membership_info(sites, active, x, chunk):
     batch = x.shape[:-1]
     flat = x.reshape((-1, n))
 
-    def one(q):
-        st = solve_from_anchors(ss, anchors, q)
-        return weights(ss, st, q), st.converged, st.pivots
+    def solve(qs):
+        st = _solve_chunk(ss, anchors, qs)
+        return jax.vmap(lambda s, q: weights(ss, s, q))(st, qs), st.converged, st.pivots
 
-    if flat.shape[0] > chunk:
-        mu, conv, piv = jax.lax.map(one, flat, batch_size=chunk)
+    Q = flat.shape[0]
+    if Q > chunk:
+        pad = (-Q) % chunk
+        padded = jnp.concatenate([flat, jnp.broadcast_to(flat[-1:], (pad, n))]) if pad else flat
+        mu, conv, piv = jax.lax.map(solve, padded.reshape((-1, chunk, n)))
+        mu, conv, piv = mu.reshape((-1, mu.shape[-1]))[:Q], conv.reshape(-1)[:Q], piv.reshape(-1)[:Q]
     else:
-        mu, conv, piv = jax.vmap(one)(flat)
+        mu, conv, piv = solve(flat)
     K = sites.shape[0]
     return mu.reshape(batch + (K,)), Info(conv.reshape(batch), piv.reshape(batch))
 

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
 from conftest import scipy_membership
@@ -67,8 +67,17 @@ def _check_partition(mu):
     np.testing.assert_allclose(mu.sum(-1), 1.0, atol=2e-6)
 
 
+def _flat_sites():
+    # Found by hypothesis: a flat hull (all sites in one plane) where float32 rounding left the
+    # dual simplex with no column to enter; it used to report convergence with zero weights.
+    s = np.full((K_P, N_P), 0.0703125)
+    s[3, 1], s[7, 2], s[10, 2] = 0.22265625, 0.09375, 0.6875
+    return s
+
+
 @settings(max_examples=30, deadline=None)
 @given(sites=sites_strategy, n_active=st.integers(N_P + 1, K_P), seed=st.integers(0, 2**31 - 1))
+@example(sites=_flat_sites(), n_active=9, seed=2)
 def test_partition_of_unity_and_reproduction(sites, n_active, seed):
     rng = np.random.default_rng(seed)
     sites = np.round(sites, 3)  # coarse grid: duplicates and co-spherical sets come up naturally
