@@ -31,8 +31,9 @@ sites are active:
   are solved once and share their weight equally.
 * Only the right-hand side depends on ``x``, so an optimal basis for one query is dual feasible
   for every query of the same site set. Batched cold queries start a dual simplex from the basis
-  of the nearest *anchor* (one per site); rollouts start from the previous step's basis
-  (:func:`solve_dual`), which typically needs no pivot at all.
+  of the nearest *anchor* (one per site), pivoting cheaply on a tableau and then re-pricing the
+  final basis exactly to verify it (:func:`solve_from_anchors`); rollouts start from the
+  previous step's basis (:func:`solve_dual`), which typically needs no pivot at all.
 
 Everything here is pure and traceable; jit and vmap are the caller's.
 """
