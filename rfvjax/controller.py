@@ -174,6 +174,7 @@ def rollout(spec: ControllerSpec, ctrl: Controller, xs: jax.Array, h0: jax.Array
         return jax.lax.scan(one, state, xb)
 
     _, (ys, hs, conv) = jax.lax.scan(block, state, xs_p.reshape((-1, R) + xs.shape[1:]))
-    ys = ys.reshape((-1, spec.n_outputs))[:T]
-    hs = hs.reshape((-1, spec.n_internal))[:T]
+    # Explicit lengths: -1 cannot be inferred when a size is 0 (no internal units, say).
+    ys = ys.reshape((xs_p.shape[0], spec.n_outputs))[:T]
+    hs = hs.reshape((xs_p.shape[0], spec.n_internal))[:T]
     return ys, hs, conv.reshape(-1)[:T]

@@ -597,6 +597,10 @@ def membership(sites, active, x, *, chunk: int = 1024):
 
 def _check(sites, active, x):
     """Shape, dtype and finiteness checks at the public API (value checks outside jit only)."""
+    # Values are checked only for concrete inputs, decided before any jnp call: inside a trace
+    # even jnp ops on constants give tracers.
+    concrete = {name: not isinstance(v, jax.core.Tracer) for name, v in (("sites", sites), ("x", x))}
+    raw = {"sites": sites, "x": x}
     sites = jnp.asarray(sites)
     if not jnp.issubdtype(sites.dtype, jnp.floating):
         sites = sites.astype(jnp.result_type(float))
@@ -611,11 +615,12 @@ def _check(sites, active, x):
         raise ValueError(f"active must have shape ({K},) to match sites {sites.shape}, got {active.shape}")
     if x.ndim < 1 or x.shape[-1] != n:
         raise ValueError(f"x must have shape (..., {n}) to match sites {sites.shape}, got {x.shape}")
-    for name, arr in (("sites", sites), ("x", x)):
-        if not isinstance(arr, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(arr))):
+    for name in ("sites", "x"):
+        if concrete[name] and not np.all(np.isfinite(np.asarray(raw[name], np.float64))):
             raise ValueError(f"{name} contains NaN or inf")
-    if not isinstance(sites, jax.core.Tracer):
-        if bool(jnp.any((sites < 0) | (sites > 1))):
+    if concrete["sites"]:
+        s = np.asarray(raw["sites"], np.float64)
+        if np.any((s < 0) | (s > 1)):
             raise ValueError("sites must lie in the unit cube [0, 1]^n (normalise inputs first)")
     return sites, active.astype(bool), x
 

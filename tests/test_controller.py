@@ -122,3 +122,13 @@ def test_spec_validation():
         C.ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=4, input_low=(1.0,), input_high=(1.0,))
     with pytest.raises(ValueError, match="capacity"):
         C.ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=0)
+
+
+def test_static_controller_without_internal_units():
+    spec = C.ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=4)
+    ctrl = C.Controller(jnp.array([[0.0], [1.0], [0.5], [0.0]]), jnp.array([[[1.0, 0]], [[0, 2]], [[0.5, 0]], [[0, 0]]]),
+                        jnp.array([True, True, True, False]), jnp.zeros(4, bool))
+    ys, hs, conv = C.rollout(spec, ctrl, jnp.array([[0.0], [0.25], [1.0]]))
+    assert hs.shape == (3, 0) and bool(conv.all())
+    # mu at 0.25: half on site 0 (1.0), half on site 2 (0.5 + 0 * x) -> 0.75
+    np.testing.assert_allclose(np.asarray(ys[:, 0]), [1.0, 0.75, 2.0], atol=1e-6)

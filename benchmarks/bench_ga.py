@@ -1,0 +1,74 @@
+"""GA engine throughput: generations/s, population 50, K=32 sites in 6-D, trivial fitness.
+
+The whole generation (selection, Voronoi crossover, mutation, add/delete with the tangent-model
+initialisation, elitism) runs inside ``lax.scan``; the fitness is a cheap reduction so the
+number measures the engine's own overhead. Compile time apart; median of repeats. Appends to
+benchmarks/RESULTS.md unless --no-record.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfvjax import ControllerSpec
+from rfvjax.evolution import GAConfig, default_params, init, make_chunk
+
+try:
+    from benchmarks._record import record, table
+except ImportError:  # run as a script from benchmarks/
+    from _record import record, table
+
+
+def trivial_fitness(pop):
+    return jnp.sum(jnp.where(pop.active[..., None, None], pop.coeffs, 0.0) ** 2, axis=(1, 2, 3))
+
+
+def run(pop_size=50, capacity=32, generations=200, repeats=5, runs=None):
+    spec = ControllerSpec(n_inputs=5, n_outputs=2, n_internal=1, capacity=capacity)
+    config = GAConfig(spec=spec, pop_size=pop_size, init_rules=(7, 20))
+    params = default_params()
+    if runs is None:
+        carry = (init(jax.random.key(0), config, params), params, jax.random.key(1))
+    else:
+        st = jax.vmap(lambda k: init(k, config, params))(jax.random.split(jax.random.key(0), runs))
+        bp = jax.tree.map(lambda a: jnp.broadcast_to(a, (runs,) + a.shape), params)
+        carry = (st, bp, jax.random.split(jax.random.key(1), runs))
+    f = make_chunk(trivial_fitness, config, generations, runs is not None)
+    t0 = time.perf_counter()
+    carry2, _ = jax.block_until_ready(f(carry))
+    compile_s = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(carry))
+        ts.append(time.perf_counter() - t0)
+    t = float(np.median(ts))
+    return generations * (runs or 1) / t, compile_s
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--generations", type=int, default=200)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-record", action="store_true")
+    a = ap.parse_args(argv)
+    rows = []
+    for runs in (None, 10):
+        gps, comp = run(generations=a.generations, repeats=a.repeats, runs=runs)
+        rows.append([f"{'1 run' if runs is None else f'{runs} runs batched'}", "50", "32 x 6-D", f"{gps:,.0f}",
+                     f"{1e3 / gps:.2f}", f"{comp:.1f}"])
+    header = ["case", "population", "capacity x dim", "generations/s (all runs)", "ms/generation", "compile s"]
+    text = table(header, rows)
+    print(text)
+    if not a.no_record:
+        record("GA engine throughput (`benchmarks/bench_ga.py`)", text,
+               {"fitness": "trivial", "generations per call": a.generations, "repeats": a.repeats})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,12 @@
+"""Evolution engine: variable-length Voronoi GA over RFV controllers (paper section 3).
+
+The engine knows nothing of tasks: it takes a fitness function over a batched population.
+"""
+
+from rfvjax.evolution import checkpoint, operators
+from rfvjax.evolution.evolve import evolve, make_chunk
+from rfvjax.evolution.ga import GAConfig, GAParams, GAState, ask, default_params, init, tell
+from rfvjax.evolution.operators import OperatorParams
+
+__all__ = ["GAConfig", "GAParams", "GAState", "OperatorParams", "ask", "checkpoint", "default_params", "evolve",
+           "init", "make_chunk", "operators", "tell"]

@@ -1,0 +1,198 @@
+"""The RFV genetic algorithm: config, params, state and evosax-style ``init / ask / tell``.
+
+Paper section 3 and the experiments' settings of section 5: population 50, Voronoi crossover
+0.8, Voronoi mutation 0.3, addition and removal of a site 0.1 each, tournament selection and
+elitism. The population is one batched :class:`~rfvjax.controller.Controller` pytree.
+
+Generation loop (``ask`` then the caller's evaluation then ``tell``):
+
+1. ``ask`` at generation 0 returns the initial population itself, so it gets evaluated.
+2. Later, the ``elites`` best individuals are copied unchanged; every other slot is filled from
+   two tournament winners: Voronoi crossover with probability ``p_crossover`` (else copies), then
+   independently mutation, site addition and site deletion with their probabilities (additions
+   are capped at a quarter of the population per generation, see ``_add_some``).
+3. ``tell`` stores the evaluated population and tracks the best individual ever seen.
+
+Fitness direction is explicit: ``GAConfig.maximize`` (True for the robot's fitness, False for
+the plant's RMS error).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from rfvjax.controller import Controller, ControllerSpec
+from rfvjax.evolution import operators as ops
+
+__all__ = ["GAConfig", "GAParams", "GAState", "default_params", "init", "ask", "tell"]
+
+
+@dataclasses.dataclass(frozen=True)
+class GAConfig:
+    """Static configuration (Python values that fix shapes and control flow)."""
+
+    spec: ControllerSpec
+    pop_size: int = 50
+    tournament_size: int = 2
+    elites: int = 1
+    maximize: bool = False
+    init_rules: tuple = (4, 12)  # initial number of (non-frozen) rules, drawn uniformly in [lo, hi]
+
+    def __post_init__(self):
+        if self.pop_size < 2:
+            raise ValueError(f"pop_size must be >= 2, got {self.pop_size}")
+        if not 1 <= self.tournament_size <= self.pop_size:
+            raise ValueError(f"tournament_size must be in [1, pop_size], got {self.tournament_size}")
+        if not 0 <= self.elites < self.pop_size:
+            raise ValueError(f"elites must be in [0, pop_size), got {self.elites}")
+        lo, hi = self.init_rules
+        if not ops.min_rules(self.spec) <= lo <= hi <= self.spec.capacity:
+            raise ValueError(f"init_rules {self.init_rules} must lie within [{ops.min_rules(self.spec)}, "
+                             f"{self.spec.capacity}] (min_rules = n + 1, capacity K)")
+
+
+class GAParams(NamedTuple):
+    """Dynamic hyper-parameters (arrays, so a sweep can vmap over them)."""
+
+    p_crossover: jax.Array
+    p_mutation: jax.Array
+    p_add: jax.Array
+    p_delete: jax.Array
+    ops: ops.OperatorParams
+
+
+def default_params(dtype=jnp.float32) -> GAParams:
+    """The paper's rates (section 5); mutation scales are ours, in unit-cube coordinates."""
+    f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    return GAParams(f(0.8), f(0.3), f(0.1), f(0.1), ops.OperatorParams(f(0.1), f(0.2), f(0.5)))
+
+
+class GAState(NamedTuple):
+    population: Controller  # batched (P, ...)
+    fitness: jax.Array  # (P,) fitness of ``population`` (worst value before the first tell)
+    best: Controller  # best individual ever seen
+    best_fitness: jax.Array  # ()
+    generation: jax.Array  # () int32: number of tells so far
+
+
+def _worst(config, dtype):
+    return jnp.asarray(-jnp.inf if config.maximize else jnp.inf, dtype)
+
+
+def _score(config, fitness):
+    """Larger is better, whatever the direction; NaN counts as the worst."""
+    s = fitness if config.maximize else -fitness
+    return jnp.where(jnp.isnan(s), -jnp.inf, s)
+
+
+def init(key, config: GAConfig, params: GAParams, apriori: Controller | None = None) -> GAState:
+    """Random initial population, optionally seeded with frozen a-priori rules in every individual.
+
+    ``apriori`` is a single controller (e.g. from a rule file) whose active rules are copied to
+    slots 0.. of every individual and frozen; random rules fill the following slots.
+    """
+    spec, P = config.spec, config.pop_size
+    kn, kc = jax.random.split(key)
+    lo, hi = config.init_rules
+    n_rules = jax.random.randint(kn, (P,), lo, hi + 1)
+    pop = jax.vmap(lambda k, r: ops.random_controller(k, spec, params.ops, r))(jax.random.split(kc, P), n_rules)
+    if apriori is not None:
+        F = int(jnp.sum(apriori.active))
+        if F + lo > spec.capacity:
+            raise ValueError(f"{F} a-priori rules + {lo} initial rules exceed the capacity {spec.capacity}")
+        order = jnp.argsort(~apriori.active)[:F]  # the active a-priori rules, in order
+
+        def seed(ind):
+            # Shift the random rules up by F slots, then write the a-priori rules in front.
+            shift = lambda a: jnp.roll(a, F, axis=0)  # noqa: E731
+            ind = jax.tree.map(shift, ind)
+            sl = jnp.arange(spec.capacity) < F
+            return Controller(
+                sites=jnp.where(sl[:, None], jnp.zeros_like(ind.sites).at[:F].set(apriori.sites[order]), ind.sites),
+                coeffs=jnp.where(sl[:, None, None],
+                                 jnp.zeros_like(ind.coeffs).at[:F].set(apriori.coeffs[order]), ind.coeffs),
+                active=ind.active | sl,
+                frozen=sl,
+            )
+
+        pop = jax.vmap(seed)(pop)
+    dtype = pop.sites.dtype
+    first = jax.tree.map(lambda a: a[0], pop)
+    return GAState(pop, jnp.full((P,), _worst(config, dtype)), first, _worst(config, dtype), jnp.zeros((), jnp.int32))
+
+
+def _tournament(key, score, size, n):
+    cand = jax.random.randint(key, (n, size), 0, score.shape[0])
+    return cand[jnp.arange(n), jnp.argmax(score[cand], axis=1)]
+
+
+def ask(key, state: GAState, params: GAParams, config: GAConfig):
+    """The next population to evaluate: (population, state)."""
+    spec, P, E = config.spec, config.pop_size, config.elites
+    score = _score(config, state.fitness)
+    n_pairs = (P - E + 1) // 2
+    k_sel, k_x, k_m, k_a, k_d, k_u = jax.random.split(key, 6)
+    parents = _tournament(k_sel, score, config.tournament_size, 2 * n_pairs).reshape(n_pairs, 2)
+    pick = lambda i: jax.tree.map(lambda a: a[i], state.population)  # noqa: E731
+    p1, p2 = pick(parents[:, 0]), pick(parents[:, 1])
+    c1, c2 = jax.vmap(lambda k, a, b: ops.voronoi_crossover(k, a, b, spec))(jax.random.split(k_x, n_pairs), p1, p2)
+    u = jax.random.uniform(k_u, (4, 2 * n_pairs))
+    do_x = jnp.concatenate([u[0, :n_pairs], u[0, :n_pairs]]) < params.p_crossover  # one draw per pair
+    kids = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), c1, c2)
+    copies = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), p1, p2)
+    kids = _select(do_x, kids, copies)
+    n_kids = 2 * n_pairs
+    mut = jax.vmap(lambda k, c: ops.mutate(k, c, params.ops, spec))(jax.random.split(k_m, n_kids), kids)
+    kids = _select(u[1] < params.p_mutation, mut, kids)
+    kids = _add_some(k_a, kids, u[2] < params.p_add, spec)
+    dele = jax.vmap(lambda k, c: ops.delete_site(k, c, spec))(jax.random.split(k_d, n_kids), kids)
+    kids = _select(u[3] < params.p_delete, dele, kids)
+    elite_idx = jnp.argsort(-score)[:E]
+    new = jax.tree.map(lambda e, k: jnp.concatenate([e[elite_idx], k[: P - E]]), state.population, kids)
+    # Generation 0: evaluate the initial population itself.
+    new = _select(jnp.broadcast_to(state.generation == 0, (P,)), state.population, new)
+    return new, state
+
+
+def _add_some(key, kids, want, spec):
+    """Site addition for the kids in ``want``, computed on a quarter-size batch only.
+
+    Adding needs a membership solve (the tangent model), the dearest step of a generation, and
+    under vmap every kid would pay for it. With the paper's rate (0.1) a quarter of the
+    population is ~5 standard deviations above the expected count; kids beyond it (if ever)
+    simply get no addition that generation.
+    """
+    n = want.shape[0]
+    M = max(1, n // 4)
+    idx = jnp.argsort(~want)[:M]  # kids that want an addition first (stable: in order)
+    sub = jax.tree.map(lambda a: a[idx], kids)
+    added = jax.vmap(lambda k, c: ops.add_site(k, c, spec))(jax.random.split(key, n)[idx], sub)
+    sub = _select(want[idx], added, sub)
+    return jax.tree.map(lambda a, b: a.at[idx].set(b), kids, sub)
+
+
+def _select(mask, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), a, b)
+
+
+def tell(key, population: Controller, fitness: jax.Array, state: GAState, params: GAParams, config: GAConfig):
+    """Stores the evaluated population; returns (state, metrics)."""
+    del key, params  # part of the ask/tell signature; this GA's tell is deterministic
+    score = _score(config, fitness)
+    i = jnp.argmax(score)
+    better = score[i] > _score(config, state.best_fitness)
+    best = jax.tree.map(lambda a, b: jnp.where(better, a[i], b), population, state.best)
+    best_fitness = jnp.where(better, fitness[i], state.best_fitness)
+    state = GAState(population, fitness, best, best_fitness, state.generation + 1)
+    finite = jnp.isfinite(fitness)
+    metrics = {
+        "best": fitness[i],
+        "mean": jnp.sum(jnp.where(finite, fitness, 0.0)) / jnp.maximum(jnp.sum(finite), 1),
+        "best_ever": best_fitness,
+        "rules_mean": jnp.mean(jnp.sum(population.active, axis=1).astype(fitness.dtype)),
+    }
+    return state, metrics

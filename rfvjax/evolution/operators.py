@@ -1,0 +1,157 @@
+"""Variation operators of the RFV genetic algorithm (paper section 3), on one individual.
+
+Every operator is a pure function of (key, individual(s), params, spec) on the fixed-capacity
+:class:`~rfvjax.controller.Controller` pytree; vmap them over a population. Rules:
+
+* **Frozen** (a-priori) rules are never moved, changed or removed, and every child has them.
+* A controller keeps at least ``min_rules`` active rules (default ``n + 1``, the fewest that can
+  span a simplex of the n-dimensional rule-input space) and at most its capacity K.
+* Inactive slots carry junk; no operator reads it as a rule.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from rfvjax import delaunay
+from rfvjax.controller import Controller, ControllerSpec
+
+__all__ = ["OperatorParams", "voronoi_crossover", "mutate", "add_site", "delete_site", "local_linear_model",
+           "min_rules", "random_controller"]
+
+
+class OperatorParams(NamedTuple):
+    """Dynamic operator hyper-parameters (arrays, so sweeps can vmap over them)."""
+
+    sigma_site: jax.Array  # () std of the Gaussian site move, in unit-cube coordinates
+    sigma_coeff: jax.Array  # () std of the Gaussian coefficient change
+    init_coeff_scale: jax.Array  # () std of random initial coefficients
+
+
+def min_rules(spec: ControllerSpec) -> int:
+    return spec.n_rule_inputs + 1
+
+
+def _free(ind: Controller):
+    return ind.active & ~ind.frozen
+
+
+def _pick(key, mask):
+    """A uniformly random index among mask (index 0 if mask is empty)."""
+    g = jnp.where(mask, jax.random.uniform(key, mask.shape), -1.0)
+    return jnp.argmax(g)
+
+
+def random_controller(key, spec: ControllerSpec, params: OperatorParams, n_rules, dtype=jnp.float32) -> Controller:
+    """Random sites in the unit cube and random consequents; the first ``n_rules`` slots active."""
+    K, n, o = spec.capacity, spec.n_rule_inputs, spec.n_rule_outputs
+    k1, k2 = jax.random.split(key)
+    sites = jax.random.uniform(k1, (K, n), dtype)
+    coeffs = params.init_coeff_scale * jax.random.normal(k2, (K, o, n + 1), dtype)
+    active = jnp.arange(K) < n_rules
+    return Controller(sites, coeffs, active, jnp.zeros((K,), bool))
+
+
+def _compact(key, sites, coeffs, active, frozen, K):
+    """Packs candidate rules into K slots: frozen first, then the others in random order.
+
+    Surplus non-frozen rules beyond the capacity are dropped at random.
+    """
+    prio = jnp.where(frozen & active, -1.0, jax.random.uniform(key, active.shape))
+    prio = jnp.where(active, prio, 2.0)
+    order = jnp.argsort(prio)[:K]
+    return Controller(sites[order], coeffs[order], active[order], (frozen & active)[order])
+
+
+def voronoi_crossover(key, p1: Controller, p2: Controller, spec: ControllerSpec):
+    """Exchanges sites across a random hyperplane; each site carries its coefficients.
+
+    The hyperplane passes through a uniform point of the unit cube with a uniformly random
+    normal direction. Child 1 takes parent 1's rules on the positive side and parent 2's on the
+    other; child 2 the reverse. Frozen rules come from parent 1 (all individuals share them).
+    Too many rules for the capacity: surplus non-frozen rules are dropped at random. Too few
+    (below :func:`min_rules`): that child is a copy of its first parent instead.
+    """
+    K = spec.capacity
+    kw, kc, k1, k2 = jax.random.split(key, 4)
+    n = p1.sites.shape[1]
+    w = jax.random.normal(kw, (n,), p1.sites.dtype)
+    c = jax.random.uniform(kc, (n,), p1.sites.dtype)
+    side1 = (p1.sites - c) @ w > 0
+    side2 = (p2.sites - c) @ w > 0
+    free1, free2 = _free(p1), _free(p2)
+
+    def child(key, take1, take2, first):
+        sites = jnp.concatenate([p1.sites, p2.sites])
+        coeffs = jnp.concatenate([p1.coeffs, p2.coeffs])
+        active = jnp.concatenate([(p1.active & p1.frozen) | (free1 & take1), free2 & take2])
+        frozen = jnp.concatenate([p1.frozen, jnp.zeros_like(p2.frozen)])
+        out = _compact(key, sites, coeffs, active, frozen, K)
+        ok = jnp.sum(out.active) >= min_rules(spec)
+        return jax.tree.map(lambda a, b: jnp.where(ok, a, b), out, first)
+
+    return child(k1, side1, ~side2, p1), child(k2, ~side1, side2, p2)
+
+
+def mutate(key, ind: Controller, params: OperatorParams, spec: ControllerSpec) -> Controller:
+    """Gaussian mutation of one random non-frozen rule: its site and all its coefficients.
+
+    Fixed standard deviations (no self-adaptation); the site is clipped to the unit cube.
+    """
+    k1, k2, k3 = jax.random.split(key, 3)
+    free = _free(ind)
+    k = _pick(k1, free)
+    hit = (jnp.arange(spec.capacity) == k) & jnp.any(free)
+    ds = params.sigma_site * jax.random.normal(k2, ind.sites.shape, ind.sites.dtype)
+    dc = params.sigma_coeff * jax.random.normal(k3, ind.coeffs.shape, ind.coeffs.dtype)
+    sites = jnp.where(hit[:, None], jnp.clip(ind.sites + ds, 0.0, 1.0), ind.sites)
+    coeffs = jnp.where(hit[:, None, None], ind.coeffs + dc, ind.coeffs)
+    return ind._replace(sites=sites, coeffs=coeffs)
+
+
+def local_linear_model(ind: Controller, z: jax.Array) -> jax.Array:
+    """Coefficients (m+r, n+1) of the controller's tangent linear model at normalised input z.
+
+    Memberships are piecewise linear, so O(I) is piecewise quadratic; its tangent at z,
+    ``O(z) + J (I - z)``, is written as ``a0 + a . I``.
+    """
+    ss = delaunay.build(ind.sites, ind.active)
+    st = jax.lax.stop_gradient(delaunay.solve_primal(ss, z))
+
+    def out(I):
+        mu = delaunay.weights(ss, st, I)
+        return mu @ (ind.coeffs[..., 0] + jnp.einsum("koj,j->ko", ind.coeffs[..., 1:], I))
+
+    O, J = out(z), jax.jacfwd(out)(z)
+    return jnp.concatenate([(O - J @ z)[:, None], J], axis=1)
+
+
+def add_site(key, ind: Controller, spec: ControllerSpec) -> Controller:
+    """Adds a rule at a uniform point of the unit cube (if below capacity).
+
+    Its consequent is the current model's tangent linear model at that point, so the output at
+    the point of insertion is unchanged (and the model stays continuous, as it always is).
+    """
+    z = jax.random.uniform(key, (spec.n_rule_inputs,), ind.sites.dtype)
+    room = ~jnp.all(ind.active)
+    slot = jnp.argmin(ind.active)  # first inactive slot
+    coeff = local_linear_model(ind, z)
+    hit = (jnp.arange(spec.capacity) == slot) & room
+    return ind._replace(
+        sites=jnp.where(hit[:, None], z, ind.sites),
+        coeffs=jnp.where(hit[:, None, None], coeff, ind.coeffs),
+        active=ind.active | hit,
+        frozen=ind.frozen & ~hit,
+    )
+
+
+def delete_site(key, ind: Controller, spec: ControllerSpec) -> Controller:
+    """Removes one random non-frozen rule, unless that would leave fewer than min_rules."""
+    free = _free(ind)
+    k = _pick(key, free)
+    ok = jnp.any(free) & (jnp.sum(ind.active) > min_rules(spec))
+    hit = (jnp.arange(spec.capacity) == k) & ok
+    return ind._replace(active=ind.active & ~hit)

@@ -1,0 +1,217 @@
+"""Evolution engine: operator invariants, GA on known problems, determinism, runs, checkpoints."""
+
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from rfvjax import ControllerSpec, delaunay
+from rfvjax.controller import Controller
+from rfvjax.evolution import GAConfig, checkpoint, default_params, evolve, init, operators as ops
+
+SPEC = ControllerSpec(n_inputs=2, n_outputs=1, n_internal=0, capacity=10)
+PARAMS = default_params()
+MIN = ops.min_rules(SPEC)
+
+
+def _individual(seed, n_free, n_frozen=0):
+    rng = np.random.default_rng(seed)
+    K = SPEC.capacity
+    sites = rng.random((K, 2)).astype(np.float32)
+    coeffs = rng.normal(size=(K, 1, 3)).astype(np.float32)
+    active = np.arange(K) < n_free + n_frozen
+    frozen = np.arange(K) < n_frozen
+    sites[:n_frozen] = np.array([[0, 0], [1, 0], [0, 1], [1, 1]])[:n_frozen]  # shared a-priori sites
+    coeffs[:n_frozen] = 7.0
+    return Controller(jnp.asarray(sites), jnp.asarray(coeffs), jnp.asarray(active), jnp.asarray(frozen))
+
+
+_cross = jax.jit(lambda k, a, b: ops.voronoi_crossover(k, a, b, SPEC))
+_mutate = jax.jit(lambda k, a: ops.mutate(k, a, PARAMS.ops, SPEC))
+_add = jax.jit(lambda k, a: ops.add_site(k, a, SPEC))
+_delete = jax.jit(lambda k, a: ops.delete_site(k, a, SPEC))
+
+
+def _output(ind, x):
+    mu = delaunay.membership(ind.sites, ind.active, x)
+    return mu @ ind.coeffs[:, 0, 0] + jnp.einsum("qk,kj,qj->q", mu, ind.coeffs[:, 0, 1:], x)
+
+
+_out = jax.jit(_output)
+
+
+def _free_sites(ind):
+    m = np.asarray(ind.active & ~ind.frozen)
+    return {tuple(r) for r in np.asarray(ind.sites)[m].round(6)}, m.sum()
+
+
+def _frozen_ok(child, parent):
+    f = np.asarray(parent.frozen)
+    pos = {tuple(r): c for r, c in zip(np.asarray(parent.sites)[f].round(6), np.asarray(parent.coeffs)[f])}
+    cf = np.asarray(child.frozen & child.active)
+    got = {tuple(r): c for r, c in zip(np.asarray(child.sites)[cf].round(6), np.asarray(child.coeffs)[cf])}
+    assert pos.keys() == got.keys()
+    for k in pos:
+        np.testing.assert_array_equal(pos[k], got[k])
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n1=st.integers(MIN, 6), n2=st.integers(MIN, 6), frozen=st.integers(0, 3))
+def test_crossover_invariants(seed, n1, n2, frozen):
+    n1, n2 = min(n1, SPEC.capacity - frozen), min(n2, SPEC.capacity - frozen)
+    p1, p2 = _individual(seed, n1, frozen), _individual(seed + 1, n2, frozen)
+    c1, c2 = _cross(jax.random.key(seed), p1, p2)
+    for c in (c1, c2):
+        k = int(c.active.sum())
+        assert MIN <= k <= SPEC.capacity
+        _frozen_ok(c, p1)
+    trimmed = max(n1, n2) + frozen > SPEC.capacity // 2
+    s1, _ = _free_sites(p1)
+    s2, _ = _free_sites(p2)
+    k1, m1 = _free_sites(c1)
+    k2, m2 = _free_sites(c2)
+    copied = (k1 == s1) or (k2 == s2)  # a child below the minimum is a copy of its parent
+    if not trimmed and not copied:
+        # Together the children hold exactly the parents' (non-frozen) rules.
+        assert m1 + m2 == n1 + n2
+        assert k1 | k2 == s1 | s2
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(MIN, 7), frozen=st.integers(0, 3))
+def test_mutation_add_delete_invariants(seed, n, frozen):
+    ind = _individual(seed, n, frozen)
+    key = jax.random.key(seed)
+    m = _mutate(key, ind)
+    changed = np.any(np.asarray(m.sites) != np.asarray(ind.sites), axis=1) | np.any(
+        np.asarray(m.coeffs) != np.asarray(ind.coeffs), axis=(1, 2))
+    assert changed.sum() == 1 and not np.any(changed & np.asarray(ind.frozen))
+    assert np.all((np.asarray(m.sites) >= 0) & (np.asarray(m.sites) <= 1))
+    d = _delete(key, ind)
+    assert int(d.active.sum()) >= MIN and np.array_equal(np.asarray(d.frozen & d.active), np.asarray(ind.frozen))
+    assert int(d.active.sum()) == (n + frozen - 1 if n + frozen > MIN and n > 0 else n + frozen)
+    a = _add(key, ind)
+    new = np.asarray(a.active & ~ind.active)
+    assert new.sum() == (1 if n + frozen < SPEC.capacity else 0)
+    if new.any():
+        z = np.asarray(a.sites)[new]
+        # The output is unchanged at the point of insertion.
+        np.testing.assert_allclose(np.asarray(_out(a, jnp.asarray(z))), np.asarray(_out(ind, jnp.asarray(z))),
+                                   atol=1e-4)
+
+
+def test_masks_never_leak():
+    ind = _individual(3, 6, 2)
+    junk = ind._replace(sites=jnp.where(ind.active[:, None], ind.sites, 0.123),
+                        coeffs=jnp.where(ind.active[:, None, None], ind.coeffs, 99.0))
+    x = jnp.asarray(np.random.default_rng(0).random((50, 2)), jnp.float32)
+    np.testing.assert_array_equal(np.asarray(_out(ind, x)), np.asarray(_out(junk, x)))
+
+
+# ---------------------------------------------------------------- the GA on known problems
+XS1 = jnp.linspace(0, 1, 41)[:, None]
+TARGET1 = jnp.where(XS1[:, 0] < 0.4, 2 * XS1[:, 0], 0.8 - 1.5 * (XS1[:, 0] - 0.4))
+SPEC1 = ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=12)
+CFG1 = GAConfig(spec=SPEC1, pop_size=30, init_rules=(2, 6))
+
+
+def _static_output(ind, xs):
+    mu = delaunay.membership(ind.sites, ind.active, xs)
+    return jnp.einsum("qk,ko->qo", mu, ind.coeffs[..., 0]) + jnp.einsum("qk,koj,qj->qo", mu, ind.coeffs[..., 1:], xs)
+
+
+def fitness1(pop):
+    return jax.vmap(lambda ind: jnp.sqrt(jnp.mean((_static_output(ind, XS1)[:, 0] - TARGET1) ** 2)))(pop)
+
+
+def test_ga_fits_piecewise_linear_function():
+    state, hist = evolve(0, fitness1, CFG1, generations=60, chunk=20, progress=False)
+    assert hist["best_ever"][0] > 0.1 and float(state.best_fitness) < 0.03
+    assert np.all(np.diff(hist["best_ever"]) <= 0)  # elitism: never worse
+
+
+G = np.linspace(0, 1, 9)
+XS2 = jnp.asarray(np.stack(np.meshgrid(G, G), -1).reshape(-1, 2), jnp.float32)
+TARGET2 = jnp.abs(XS2[:, 0] - 0.5) + jnp.abs(XS2[:, 1] - 0.3)  # kinks along two lines
+CFG2 = GAConfig(spec=ControllerSpec(n_inputs=2, n_outputs=1, n_internal=0, capacity=16), pop_size=30, init_rules=(3, 3))
+
+
+def fitness2(pop):
+    return jax.vmap(lambda ind: jnp.sqrt(jnp.mean((_static_output(ind, XS2)[:, 0] - TARGET2) ** 2)))(pop)
+
+
+def test_ga_grows_rules_when_needed():
+    state, hist = evolve(1, fitness2, CFG2, generations=60, chunk=30, progress=False)
+    assert float(state.best_fitness) < 0.5 * float(hist["best_ever"][0])
+    assert int(state.best.active.sum()) > 3 and hist["rules_mean"][-1] > 3.5
+
+
+# ---------------------------------------------------------------- determinism, runs, checkpoints
+def test_determinism_and_no_recompile(caplog):
+    a, ha = evolve(5, fitness1, CFG1, generations=6, chunk=3, progress=False)
+    with jax.log_compiles(True), caplog.at_level(logging.DEBUG):
+        caplog.clear()
+        b, hb = evolve(5, fitness1, CFG1, generations=6, chunk=3, progress=False)
+    assert not [r for r in caplog.records if "Compiling" in r.getMessage() and "chunk" in r.getMessage()]
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    c, _ = evolve(6, fitness1, CFG1, generations=6, chunk=3, progress=False)
+    assert not np.array_equal(np.asarray(a.population.sites), np.asarray(c.population.sites))
+
+
+def test_batched_runs_sharded_equal_unsharded():
+    assert jax.device_count() == 2  # conftest forces two host devices
+    s1, h1 = evolve(2, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False, shard=True)
+    s2, h2 = evolve(2, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False, shard=False)
+    assert h1["best"].shape == (2, 4)
+    assert len(s1.population.sites.sharding.device_set) == 2  # really spread over both devices
+    # XLA compiles a per-device batch of one run differently from a batch of two, so floats may
+    # differ in the last bit; every discrete outcome (which rules exist) must be identical.
+    np.testing.assert_array_equal(np.asarray(s1.population.active), np.asarray(s2.population.active))
+    for x, y in zip(jax.tree.leaves(s1), jax.tree.leaves(s2)):
+        np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), rtol=1e-5, atol=1e-6)
+    assert not np.array_equal(np.asarray(s1.population.sites[0]), np.asarray(s1.population.sites[1]))
+
+
+def test_checkpoint_resume_is_bit_identical(tmp_path):
+    path = tmp_path / "ga.npz"
+    full, hf = evolve(3, fitness1, CFG1, generations=8, chunk=2, runs=2, progress=False)
+    evolve(3, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False, checkpoint=path)  # "killed" at 4
+    assert path.exists() and not list(tmp_path.glob("*.tmp"))
+    res, hr = evolve(3, fitness1, CFG1, generations=8, chunk=2, runs=2, progress=False, checkpoint=path, resume=True)
+    for x, y in zip(jax.tree.leaves(full), jax.tree.leaves(res)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for k in hf:
+        np.testing.assert_array_equal(hf[k], hr[k])
+    with pytest.raises(checkpoint.CheckpointError, match="different configuration"):
+        evolve(3, fitness1, CFG1, generations=8, chunk=2, runs=3, progress=False, checkpoint=path, resume=True)
+    path.write_bytes(b"not a checkpoint")
+    with pytest.raises(checkpoint.CheckpointError, match="not a readable checkpoint"):
+        evolve(3, fitness1, CFG1, generations=8, chunk=2, progress=False, checkpoint=path, resume=True)
+
+
+def test_apriori_rules_survive_evolution():
+    apriori = _individual(0, 0, 4)
+    cfg = GAConfig(spec=SPEC, pop_size=8, init_rules=(3, 5))
+    st0 = init(jax.random.key(0), cfg, PARAMS, apriori)
+    assert bool(jnp.all(st0.population.frozen[:, :4])) and bool(jnp.all(st0.population.sites[:, :4] == apriori.sites[:4]))
+    with pytest.raises(ValueError, match="capacity"):
+        init(jax.random.key(0), GAConfig(spec=SPEC, pop_size=8, init_rules=(7, 8)), PARAMS, apriori)
+    # Through a whole evolution, every individual keeps the a-priori rules bit for bit.
+    pad = lambda a, n: jnp.concatenate([a, jnp.zeros((n,) + a.shape[1:], a.dtype)])  # noqa: E731
+    apriori16 = jax.tree.map(lambda a: pad(a, 6), apriori)
+    state, _ = evolve(4, fitness2, CFG2, generations=6, chunk=3, progress=False, apriori=apriori16)
+    for ind in (state.best, jax.tree.map(lambda a: a[-1], state.population)):
+        assert bool(jnp.all(ind.frozen[:4] & ind.active[:4]))
+        np.testing.assert_array_equal(np.asarray(ind.sites[:4]), np.asarray(apriori.sites[:4]))
+        np.testing.assert_array_equal(np.asarray(ind.coeffs[:4]), np.asarray(apriori.coeffs[:4]))
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="tournament_size"):
+        GAConfig(spec=SPEC, pop_size=4, tournament_size=5)
+    with pytest.raises(ValueError, match="init_rules"):
+        GAConfig(spec=SPEC, init_rules=(1, 2))
