@@ -105,10 +105,11 @@ def mutate(key, ind: Controller, params: OperatorParams, spec: ControllerSpec) -
     free = _free(ind)
     k = _pick(k1, free)
     hit = (jnp.arange(spec.capacity) == k) & jnp.any(free)
-    ds = params.sigma_site * jax.random.normal(k2, ind.sites.shape, ind.sites.dtype)
-    dc = params.sigma_coeff * jax.random.normal(k3, ind.coeffs.shape, ind.coeffs.dtype)
-    sites = jnp.where(hit[:, None], jnp.clip(ind.sites + ds, 0.0, 1.0), ind.sites)
-    coeffs = jnp.where(hit[:, None, None], ind.coeffs + dc, ind.coeffs)
+    # Draw noise for the one rule only: random bits are a large share of a generation on CPU.
+    ds = params.sigma_site * jax.random.normal(k2, ind.sites.shape[1:], ind.sites.dtype)
+    dc = params.sigma_coeff * jax.random.normal(k3, ind.coeffs.shape[1:], ind.coeffs.dtype)
+    sites = jnp.where(hit[:, None], jnp.clip(ind.sites + ds[None], 0.0, 1.0), ind.sites)
+    coeffs = jnp.where(hit[:, None, None], ind.coeffs + dc[None], ind.coeffs)
     return ind._replace(sites=sites, coeffs=coeffs)
 
 
