@@ -1,6 +1,7 @@
 """rfvjax: Recurrent Fuzzy Voronoi controllers in JAX (Kavka, Schoenauer, Roggero, GECCO 2005)."""
 
-from rfvjax.controller import Controller, ControllerSpec, InferenceState, rollout, step
+from rfvjax.controller import (Controller, ControllerSpec, InferenceState, closed_loop, population_closed_loop,
+                               rollout, step)
 from rfvjax.delaunay import membership, membership_info, membership_trajectory
 from rfvjax.rules import RuleFileError, load as load_rules, save as save_rules
 
@@ -9,6 +10,8 @@ __all__ = [
     "ControllerSpec",
     "InferenceState",
     "RuleFileError",
+    "closed_loop",
+    "population_closed_loop",
     "load_rules",
     "membership",
     "membership_info",

@@ -1,8 +1,9 @@
-"""Command line: ``rfvjax demo`` (more experiments join as they land)."""
+"""Command line: ``rfvjax demo`` and ``rfvjax plant`` (more experiments join as they land)."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -69,6 +70,43 @@ def _demo(args) -> int:
     return 0
 
 
+def _use_all_cores() -> None:
+    """One XLA host device per core, so batched runs are sharded over the cores (XLA:CPU runs
+    one program mostly on one core). XLA reads the flag when jax first creates its backend, so
+    this must run before any device is touched; a user's own XLA_FLAGS setting wins."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
+
+
+def _plant(args) -> int:
+    from rfvjax.evolution import FinetuneConfig
+    from rfvjax.experiments import plant
+
+    ft = None
+    if args.finetune:
+        ft = FinetuneConfig(steps=args.ft_steps, learning_rate=args.ft_lr, top=args.ft_top, every=args.ft_every)
+    plant.run(args.out, runs=args.runs, generations=args.generations, seed=args.seed, pop_size=args.pop_size,
+              chunk=args.chunk, finetune=ft, resume=args.resume, progress=not args.no_progress)
+    return 0
+
+
+def _positive(name, cast=int):
+    """An argparse type: a number of type ``cast`` that must be positive (>= 1 for ints)."""
+    what = "an integer" if cast is int else "a number"
+
+    def parse(v):
+        try:
+            x = cast(v)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be {what}, got {v!r}") from None
+        if not (x >= 1 if cast is int else x > 0):
+            raise argparse.ArgumentTypeError(f"{name} must be {'>= 1' if cast is int else '> 0'}, got {x}")
+        return x
+
+    return parse
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="rfvjax", description="Recurrent Fuzzy Voronoi controllers in JAX")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -76,7 +114,31 @@ def main(argv=None) -> int:
     demo.add_argument("--out", default="results/demo", help="output folder (default: results/demo)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--rules", type=int, default=6, help="random rules besides the 4 corners (0..12)")
+    pl = sub.add_parser("plant", help="the paper's plant-control experiment (Table 1)",
+                        description="Evolves RFV controllers for the recurrent plant of the paper's section 5.1 "
+                                    "(defaults: the paper's protocol, 50 runs x 1200 generations).")
+    pl.add_argument("--runs", type=_positive("--runs"), default=50, help="independent runs (default 50)")
+    pl.add_argument("--generations", type=_positive("--generations"), default=1200, help="default 1200")
+    pl.add_argument("--pop-size", type=_positive("--pop-size"), default=50, help="default 50")
+    pl.add_argument("--seed", type=int, default=0)
+    pl.add_argument("--out", default="results/plant", help="output folder (default: results/plant)")
+    pl.add_argument("--chunk", type=_positive("--chunk"), default=20, help="generations per compiled call")
+    pl.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
+    pl.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ft = pl.add_argument_group("hybrid: Lamarckian fine-tuning of the consequents with Adam (beyond the paper)")
+    ft.add_argument("--finetune", action="store_true", help="enable fine-tuning")
+    ft.add_argument("--ft-every", type=_positive("--ft-every"), default=100, help="generations between (default 100)")
+    ft.add_argument("--ft-steps", type=_positive("--ft-steps"), default=20, help="Adam steps (default 20)")
+    ft.add_argument("--ft-top", type=_positive("--ft-top"), default=5, help="individuals per run (default 5)")
+    ft.add_argument("--ft-lr", type=_positive("--ft-lr", float), default=0.01, help="learning rate (default 0.01)")
     args = ap.parse_args(argv)
+    if args.command == "plant":
+        if args.pop_size < 2:
+            ap.error("--pop-size must be >= 2")
+        if args.ft_top > args.pop_size:
+            ap.error("--ft-top cannot exceed --pop-size")
+        _use_all_cores()
+        return _plant(args)
     if args.command == "demo":
         if not 0 <= args.rules <= 12:
             ap.error("--rules must be between 0 and 12")

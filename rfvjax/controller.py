@@ -34,7 +34,7 @@ import numpy as np
 
 from rfvjax import delaunay
 
-__all__ = ["ControllerSpec", "Controller", "InferenceState", "prepare", "init_state", "step", "refresh", "rollout",
+__all__ = ["ControllerSpec", "Controller", "InferenceState", "prepare", "init_state", "step", "refresh", "closed_loop", "population_closed_loop", "rollout",
            "empty", "normalize_inputs"]
 
 
@@ -107,13 +107,19 @@ def empty(spec: ControllerSpec, dtype=jnp.float32) -> Controller:
 
 
 def normalize_inputs(spec: ControllerSpec, x: jax.Array, h: jax.Array) -> jax.Array:
-    """I = x:h mapped to the unit cube (internal part clipped, see module docstring)."""
+    """I = x:h mapped to the unit cube (clipped, see module docstring).
+
+    A NaN input (a closed loop that has already overflowed) becomes 0: its outputs are garbage
+    either way, but a NaN query would keep the membership solver pivoting to its iteration cap
+    at every step, and under vmap the whole batch would wait for it.
+    """
     dt = x.dtype if spec.n_inputs else h.dtype
     lo, hi = jnp.asarray(spec.input_low, dt), jnp.asarray(spec.input_high, dt)
     ilo, ihi = jnp.asarray(spec.internal_low, dt), jnp.asarray(spec.internal_high, dt)
     xn = jnp.clip((x - lo) / (hi - lo), 0.0, 1.0)
     hn = jnp.clip((h - ilo) / (ihi - ilo), 0.0, 1.0)
-    return jnp.concatenate([xn, hn])
+    I = jnp.concatenate([xn, hn])
+    return jnp.where(jnp.isnan(I), 0.0, I)
 
 
 def prepare(spec: ControllerSpec, ctrl: Controller) -> delaunay.SiteSet:
@@ -139,7 +145,8 @@ def init_state(spec: ControllerSpec, ctrl: Controller, ss: delaunay.SiteSet, x0:
 def step(spec: ControllerSpec, ctrl: Controller, ss: delaunay.SiteSet, state: InferenceState, x: jax.Array):
     """One inference step: returns (y (m,), new state with h' (r,)), paper eqs. 2-5."""
     I = normalize_inputs(spec, x, state.h)
-    lp = delaunay.solve_dual(ss, state.lp, I)
+    # The basis search is discrete: gradients flow through the weights alone (see delaunay.weights).
+    lp = delaunay.solve_dual(ss, state.lp, jax.lax.stop_gradient(I))
     y, h_next = _outputs(spec, ctrl, ss, lp, I)
     return y, InferenceState(h=h_next, lp=lp)
 
@@ -150,8 +157,85 @@ def refresh(ss: delaunay.SiteSet, state: InferenceState, spec: ControllerSpec, x
     return state._replace(lp=delaunay.refactor(ss, state.lp.basis, I))
 
 
+def _basic_outputs(spec, G, ss, lp, I):
+    """Outputs from the n + 1 basic rules only (``G`` = :func:`delaunay.grouped` coefficients);
+    equal to :func:`_outputs`, which weighs all K rules."""
+    K = ss.rep.shape[0]
+    w = delaunay.basic_weights(ss, lp, I)
+    g = G[jnp.minimum(lp.basis, K - 1)]  # (n+1, m+r, n+1); virtual vertices carry w = 0
+    O = w @ (g[..., 0] + jnp.sum(g[..., 1:] * I, axis=-1))
+    return O[: spec.n_outputs], O[spec.n_outputs:]
+
+
+def population_closed_loop(spec: ControllerSpec, pop: Controller, observe, advance, env0, T: int,
+                           h0: jax.Array | None = None, *, compact: bool = True):
+    """Runs a population of controllers (leading axis B), each in a loop with its own
+    environment, for ``T`` steps in one ``lax.scan``.
+
+    Each step, for every individual: ``x = observe(env)`` (external inputs (l,)), one inference
+    step gives ``y`` (m,), then ``env, record = advance(env, y)``. ``observe`` and ``advance``
+    are written for one individual; ``env0`` is batched like ``pop``. The warm-start basis is
+    rebuilt every ``spec.refactor_every`` steps, which bounds the drift of the updated inverse.
+
+    With ``compact`` the membership solves of the batch are compacted
+    (:func:`delaunay.solve_dual_batch`): results are the same, but the batch no longer waits
+    for its slowest lane at every pivot, which is most of the cost of a plain vmap.
+
+    Returns:
+      (final env, records (B, T, ...), hs (B, T, r) internal values produced at each step,
+      converged (B, T) bool: whether every membership solve converged).
+    """
+    if T < 1:
+        raise ValueError(f"T must be >= 1, got {T}")
+    B, dt = pop.sites.shape[0], pop.sites.dtype
+    ss = jax.vmap(lambda c: prepare(spec, c))(pop)
+    G = jax.vmap(delaunay.grouped)(ss, pop.coeffs)
+    obs = jax.vmap(lambda env: jnp.asarray(observe(env), dt))
+    h0 = jnp.zeros((B, spec.n_internal), dt) if h0 is None else jnp.broadcast_to(jnp.asarray(h0, dt),
+                                                                                (B, spec.n_internal))
+    state = jax.vmap(lambda c, s, x, h: init_state(spec, c, s, x, h))(pop, ss, obs(env0), h0)
+    solve = delaunay.solve_dual_batch if compact else jax.vmap(delaunay.solve_dual)
+    norm = jax.vmap(lambda x, h: normalize_inputs(spec, x, h))
+
+    def one(carry, _):
+        env, state = carry
+        I = norm(obs(env), state.h)
+        # The basis search is discrete: gradients flow through the weights alone.
+        lp = solve(ss, state.lp, jax.lax.stop_gradient(I))
+        y, h = jax.vmap(lambda g, s, l, i: _basic_outputs(spec, g, s, l, i))(G, ss, lp, I)
+        env, rec = jax.vmap(advance)(env, y)
+        return (env, InferenceState(h, lp)), (rec, h, lp.converged)
+
+    def block(carry, length):
+        env, state = carry
+        x = obs(env)
+        state = jax.vmap(lambda s, st, xx: refresh(s, st, spec, xx))(ss, state, x)
+        return jax.lax.scan(one, (env, state), None, length=length)
+
+    R = max(1, min(spec.refactor_every, T))
+    full, rest = divmod(T, R)
+    carry, outs = jax.lax.scan(lambda c, _: block(c, R), (env0, state), None, length=full)
+    outs = jax.tree.map(lambda a: a.reshape((full * R,) + a.shape[2:]), outs)
+    if rest:
+        carry, tail = block(carry, rest)
+        outs = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outs, tail)
+    recs, hs, conv = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), outs)  # time-major -> batch-major
+    return carry[0], recs, hs.reshape((B, T, spec.n_internal)), conv
+
+
+def closed_loop(spec: ControllerSpec, ctrl: Controller, observe, advance, env0, T: int, h0: jax.Array | None = None):
+    """:func:`population_closed_loop` for one controller and one environment (vmap it freely).
+
+    Returns (final env, records (T, ...), hs (T, r), converged (T,)).
+    """
+    one = lambda tree: jax.tree.map(lambda a: jnp.asarray(a)[None], tree)  # noqa: E731
+    h0 = None if h0 is None else jnp.asarray(h0)[None]
+    out = population_closed_loop(spec, one(ctrl), observe, advance, one(env0), T, h0, compact=False)
+    return jax.tree.map(lambda a: a[0], out)
+
+
 def rollout(spec: ControllerSpec, ctrl: Controller, xs: jax.Array, h0: jax.Array | None = None):
-    """Runs the controller over external inputs xs (T, l) with ``lax.scan``.
+    """Runs the controller over external inputs xs (T, l) with ``lax.scan`` (open loop).
 
     Returns:
       (ys (T, m), hs (T, r), converged (T,) bool): outputs, the internal values produced at each
@@ -159,22 +243,6 @@ def rollout(spec: ControllerSpec, ctrl: Controller, xs: jax.Array, h0: jax.Array
     """
     xs = jnp.asarray(xs, ctrl.sites.dtype)
     T = xs.shape[0]
-    ss = prepare(spec, ctrl)
-    state = init_state(spec, ctrl, ss, xs[0], h0)
-    R = max(1, min(spec.refactor_every, T))
-    pad = (-T) % R
-    xs_p = jnp.concatenate([xs, jnp.broadcast_to(xs[-1:], (pad,) + xs.shape[1:])]) if pad else xs
-
-    def one(state, x):
-        y, state = step(spec, ctrl, ss, state, x)
-        return state, (y, state.h, state.lp.converged)
-
-    def block(state, xb):
-        state = refresh(ss, state, spec, xb[0])
-        return jax.lax.scan(one, state, xb)
-
-    _, (ys, hs, conv) = jax.lax.scan(block, state, xs_p.reshape((-1, R) + xs.shape[1:]))
-    # Explicit lengths: -1 cannot be inferred when a size is 0 (no internal units, say).
-    ys = ys.reshape((xs_p.shape[0], spec.n_outputs))[:T]
-    hs = hs.reshape((xs_p.shape[0], spec.n_internal))[:T]
-    return ys, hs, conv.reshape(-1)[:T]
+    _, ys, hs, conv = closed_loop(spec, ctrl, lambda t: xs[t], lambda t, y: (t + 1, y), jnp.zeros((), jnp.int32),
+                                  T, h0)
+    return ys.reshape((T, spec.n_outputs)), hs, conv

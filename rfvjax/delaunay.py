@@ -59,6 +59,9 @@ __all__ = [
     "solve_from_anchors",
     "refactor",
     "weights",
+    "basic_weights",
+    "grouped",
+    "solve_dual_batch",
     "membership",
     "membership_info",
     "membership_trajectory",
@@ -380,6 +383,90 @@ def _weights(ss: SiteSet, basis, Binv, x):
     mu = jnp.sum(jnp.where(basis[None, :] == jnp.arange(K)[:, None], w[None, :], 0.0), axis=1)
     mu = mu / jnp.maximum(jnp.sum(mu), jnp.finfo(w.dtype).tiny)
     return mu[ss.rep] * ss.share
+
+
+def basic_weights(ss: SiteSet, st: LPState, x: jax.Array) -> jax.Array:
+    """The weights (n+1,) of the basis columns ``st.basis`` for query x: what :func:`weights`
+    scatters onto the sites, before the scatter (0 on virtual vertices). Differentiable in x.
+
+    Paired with :func:`grouped` coefficients this gives a rule base's output from n + 1 rows
+    instead of K, the cheap path of closed-loop rollouts.
+    """
+    K = ss.rep.shape[0]
+    b = _rhs(x)
+    Binv = jax.lax.stop_gradient(st.Binv)
+    xB = _mv(Binv, b)
+    xB = xB + _mv(Binv, b - _mv(ss.A[:, st.basis], xB))  # one refinement step, as in weights
+    w = jnp.where(st.basis < K, jnp.maximum(xB, 0.0), 0.0)
+    return w / jnp.maximum(jnp.sum(w), jnp.finfo(w.dtype).tiny)
+
+
+def grouped(ss: SiteSet, values: jax.Array) -> jax.Array:
+    """Per-site values (K, ...) averaged over each duplicate group onto its representative
+    site (the one the basis can hold), so ``basic_weights @ grouped[basis]`` equals
+    ``weights @ values``."""
+    K = ss.rep.shape[0]
+    to_rep = jnp.where(ss.rep[None, :] == jnp.arange(K)[:, None], ss.share[None, :], 0.0)  # (rep, site)
+    return jnp.tensordot(to_rep.astype(values.dtype), values, axes=1)
+
+
+def solve_dual_batch(ss: SiteSet, st: LPState, x: jax.Array, first_cap: int = 0,
+                     stages: tuple = ((2, 1), (4, 2), (8, 3), (16, 4)), last: int = 32) -> LPState:
+    """:func:`solve_dual` for a batch (leading axis B of ss, st, x), without lock-step waste.
+
+    Under vmap a ``while_loop`` runs until its slowest lane is done: in a closed loop a step
+    needs ~0.7 pivots on average but ~8-12 for the worst of a few thousand lanes, and a pivot
+    costs ~1 us per lane on XLA:CPU. So every lane gets ``first_cap`` pivots (0: just the
+    feasibility test, enough for ~70% of closed-loop steps); then, for each ``(div, cap)`` of
+    ``stages``, the unfinished lanes (gathered first) continue in a batch of ``B // div`` for
+    ``cap`` more pivots; whatever is left is finished ``B // last`` lanes at a time until no
+    lane is left (or all at once when more than four such rounds would be needed). The default
+    stages fit the pivot counts of closed loops with evolved plant controllers (28% of steps
+    pivot, 8% more than twice, 2% more than seven times, 0.5% more than nine): 3.1 us per
+    lane-step there against 5.5 for stages ((2, 1), (4, 2), (16, 4)) and last 64, and 10 for a
+    plain vmap (random controllers).
+
+    The result is the solve_dual result for every lane (the optimal basis is unique under the
+    lexicographic costs; the tests compare bases); only the pivot count of a restarted lane
+    may differ.
+    """
+    B = x.shape[0]
+    solve = lambda cap: jax.vmap(lambda s, t, q: solve_dual(s, t, q, max_pivots=cap))  # noqa: E731
+    take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
+    put = lambda tree, i, sub: jax.tree.map(lambda a, b: a.at[i].set(b), tree, sub)  # noqa: E731
+
+    def stage(st, tried, M, cap):
+        todo = ~st.converged & ~tried
+        idx = jnp.argsort(~todo)[:M]  # unfinished lanes first (stable)
+        sub = solve(cap)(take(ss, idx), take(st, idx), x[idx])
+        sub = sub._replace(pivots=sub.pivots + st.pivots[idx])
+        keep = todo[idx]  # lanes pulled in only to fill the batch keep their state
+        sub = jax.tree.map(lambda n, o: jnp.where(keep.reshape(keep.shape + (1,) * (n.ndim - 1)), n, o),
+                           sub, take(st, idx))
+        return put(st, idx, sub), tried.at[idx].set(tried[idx] | (keep & (cap >= _MAX_DUAL_PIVOTS)))
+
+    st = solve(first_cap)(ss, st, x)
+    tried = jnp.zeros((B,), bool)
+    for div, cap in stages:
+        st, tried = stage(st, tried, max(1, B // div), cap)
+    M = max(1, B // last)
+
+    def cond(c):
+        st, tried = c
+        return jnp.any(~st.converged & ~tried)
+
+    def few_left():
+        return jax.lax.while_loop(cond, lambda c: stage(*c, M, _MAX_DUAL_PIVOTS), (st, tried))[0]
+
+    def many_left():
+        # Wild batches (diverging loops, random initial populations) can leave far more than M
+        # lanes: finishing them M at a time would serialise the batch, so all go at once.
+        todo = ~st.converged & ~tried
+        new = solve(_MAX_DUAL_PIVOTS)(ss, st, x)
+        new = new._replace(pivots=new.pivots + st.pivots)
+        return jax.tree.map(lambda n, o: jnp.where(todo.reshape(todo.shape + (1,) * (n.ndim - 1)), n, o), new, st)
+
+    return jax.lax.cond(jnp.sum(~st.converged & ~tried) > 4 * M, many_left, few_left)
 
 
 def build_anchors(ss: SiteSet, sites: jax.Array, active: jax.Array) -> Anchors:

@@ -215,6 +215,31 @@ def test_warm_start_equals_cold_start():
     assert float(np.mean(info.pivots)) < 1.0  # the point of warm starts
 
 
+@pytest.mark.parametrize("jump", [0.05, 1.0], ids=["small-steps", "far-jumps"])
+def test_batched_compacted_solve_equals_per_lane_solve(jump):
+    """solve_dual_batch (capped stages, gathered stragglers) == solve_dual lane by lane, for
+    batches where few lanes pivot (the few-left rounds) and where most pivot a lot (all at once)."""
+    rng = np.random.default_rng(4)
+    B, K, n = 64, 24, 3
+    with jax.enable_x64(True):
+        sites = jnp.asarray(rng.random((B, K, n)))
+        active = jnp.asarray(rng.random((B, K)) < 0.8)
+        ss = jax.vmap(delaunay.build)(sites, active)
+        x0 = rng.random((B, n))
+        x1 = np.clip(x0 + jump * rng.uniform(-1, 1, (B, n)), 0, 1)
+        st0 = jax.vmap(delaunay.solve_primal)(ss, jnp.asarray(x0))
+        one = jax.jit(jax.vmap(delaunay.solve_dual))(ss, st0, jnp.asarray(x1))
+        batch = jax.jit(delaunay.solve_dual_batch)(ss, st0, jnp.asarray(x1))
+        assert bool(one.converged.all()) and bool(batch.converged.all())
+        np.testing.assert_array_equal(np.sort(np.asarray(batch.basis), 1), np.sort(np.asarray(one.basis), 1))
+        mu1 = jax.vmap(delaunay.weights)(ss, one, jnp.asarray(x1))
+        mu2 = jax.vmap(delaunay.weights)(ss, batch, jnp.asarray(x1))
+        np.testing.assert_allclose(np.asarray(mu2), np.asarray(mu1), atol=1e-12)
+        piv = np.asarray(one.pivots)
+        # The cases really exercise the stages: some lanes pivot beyond every stage cap.
+        assert piv.max() > 10 if jump == 1.0 else (0 < piv.mean() < 1.5)
+
+
 # ---------------------------------------------------------------- compilation and API
 def test_no_recompile_with_new_values(caplog):
     rng = np.random.default_rng(4)

@@ -5,8 +5,9 @@ The engine knows nothing of tasks: it takes a fitness function over a batched po
 
 from rfvjax.evolution import checkpoint, operators
 from rfvjax.evolution.evolve import evolve, make_chunk
-from rfvjax.evolution.ga import GAConfig, GAParams, GAState, ask, default_params, init, tell
+from rfvjax.evolution.finetune import FinetuneConfig, finetune
+from rfvjax.evolution.ga import GAConfig, GAParams, GAState, ask, default_params, init, revise, tell
 from rfvjax.evolution.operators import OperatorParams
 
-__all__ = ["GAConfig", "GAParams", "GAState", "OperatorParams", "ask", "checkpoint", "default_params", "evolve",
-           "init", "make_chunk", "operators", "tell"]
+__all__ = ["FinetuneConfig", "GAConfig", "GAParams", "GAState", "OperatorParams", "ask", "checkpoint", "default_params",
+           "evolve", "finetune", "init", "make_chunk", "operators", "revise", "tell"]

@@ -3,6 +3,7 @@ progress between chunks and atomic checkpoints at chunk boundaries (bit-identica
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from pathlib import Path
 from typing import Callable
@@ -13,9 +14,10 @@ import numpy as np
 
 from rfvjax.controller import Controller
 from rfvjax.evolution import checkpoint as ckpt
-from rfvjax.evolution.ga import GAConfig, GAParams, GAState, ask, default_params, init, tell
+from rfvjax.evolution.finetune import FinetuneConfig, finetune
+from rfvjax.evolution.ga import GAConfig, GAParams, GAState, ask, default_params, init, revise, tell
 
-__all__ = ["evolve", "make_chunk"]
+__all__ = ["evolve", "make_chunk", "make_refine"]
 
 
 def _key(key):
@@ -27,45 +29,105 @@ def _key(key):
 
 
 @functools.lru_cache(maxsize=64)
-def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool):
+def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, devices: int = 1):
     """A jitted function advancing the carry (state, params, key) by ``length`` generations.
+
+    With ``runs`` the carry has a leading runs axis: ``ask`` and ``tell`` are vmapped over it,
+    but the fitness function sees the populations of all runs (on a device) flattened into one
+    batch of R * P individuals. Vmapping the evaluation over runs instead would batch its
+    gathers and while loops once more, which costs ~3x on XLA:CPU for closed-loop tasks. With
+    ``devices > 1`` the runs axis is split over devices with ``shard_map``, each device
+    evaluating its own runs.
 
     Cached on its (hashable) arguments, so repeated ``evolve`` calls with the same fitness
     function and configuration compile nothing new.
     """
 
+    def flat_fitness(pop):
+        R = pop.sites.shape[0]
+        flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), pop)
+        return fitness_fn(flat).reshape(R, -1)
+
+    evaluate = flat_fitness
+    if runs and devices > 1:
+        mesh = jax.sharding.Mesh(np.array(jax.devices()[:devices]), ("runs",))
+        spec = jax.sharding.PartitionSpec("runs")
+        # check_vma=False: fitness functions are written for one device and start loops from
+        # constants, which the varying-axes type check would reject.
+        evaluate = jax.shard_map(flat_fitness, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+
     def one_gen(carry, _):
         state, params, key = carry
-        key, k_ask, k_tell = jax.random.split(key, 3)
-        pop, state = ask(k_ask, state, params, config)
-        fit = fitness_fn(pop)
-        state, metrics = tell(k_tell, pop, fit, state, params, config)
-        return (state, params, key), metrics
+        if not runs:
+            key, k_ask, k_tell = jax.random.split(key, 3)
+            pop, state = ask(k_ask, state, params, config)
+            state, metrics = tell(k_tell, pop, fitness_fn(pop), state, params, config)
+            return (state, params, key), metrics
+        keys = jax.vmap(lambda k: jax.random.split(k, 3))(key)
+        pop, state = jax.vmap(lambda k, s, p: ask(k, s, p, config))(keys[:, 1], state, params)
+        fit = evaluate(pop)
+        state, metrics = jax.vmap(lambda k, pp, f, s, p: tell(k, pp, f, s, p, config))(keys[:, 2], pop, fit, state,
+                                                                                        params)
+        return (state, params, keys[:, 0]), metrics
 
     def chunk(carry):
-        return jax.lax.scan(one_gen, carry, None, length=length)
+        carry, metrics = jax.lax.scan(one_gen, carry, None, length=length)
+        return carry, jax.tree.map(lambda m: jnp.moveaxis(m, 0, -1), metrics) if runs else metrics
 
-    return jax.jit(jax.vmap(chunk) if runs else chunk)
+    return jax.jit(chunk)
 
 
-def _shard(carry, runs):
-    """Shards the leading runs axis over the available devices when it divides evenly."""
-    devs = jax.devices()
-    if not runs or len(devs) < 2 or runs % len(devs):
+@functools.lru_cache(maxsize=16)
+def make_refine(fitness_fn: Callable, config: GAConfig, ft: FinetuneConfig, runs: bool, devices: int = 1):
+    """A jitted function applying :func:`~rfvjax.evolution.finetune.finetune` to the carry's
+    populations (per run, sharded like :func:`make_chunk`); returns (carry, gain per run)."""
+
+    def local(state):
+        pop, fit, gain = finetune(fitness_fn, state.population, state.fitness, ft, config.maximize)
+        return jax.vmap(lambda s, p, f: revise(s, p, f, config))(state, pop, fit), gain
+
+    if runs and devices > 1:
+        mesh = jax.sharding.Mesh(np.array(jax.devices()[:devices]), ("runs",))
+        spec = jax.sharding.PartitionSpec("runs")
+        local = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+
+    def refine(carry):
+        state, params, key = carry
+        if not runs:
+            state, gain = local(jax.tree.map(lambda a: a[None], state))
+            return (jax.tree.map(lambda a: a[0], state), params, key), gain[0]
+        state, gain = local(state)
+        return (state, params, key), gain
+
+    return jax.jit(refine)
+
+
+def _devices(runs, shard):
+    """How many devices the runs axis is split over (all of them when they divide it)."""
+    n = len(jax.devices())
+    return n if shard and runs and n > 1 and runs % n == 0 else 1
+
+
+def _shard(carry, devices):
+    """Shards the leading runs axis of every carry array over ``devices`` devices."""
+    if devices < 2:
         return carry
-    mesh = jax.sharding.Mesh(np.array(devs), ("runs",))
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:devices]), ("runs",))
     sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
     return jax.device_put(carry, sh)
 
 
 def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig, params: GAParams | None = None,
            generations: int = 100, *, runs: int | None = None, chunk: int = 10, apriori: Controller | None = None,
-           checkpoint: str | Path | None = None, resume: bool = False, progress: bool = True, shard: bool = True):
+           checkpoint: str | Path | None = None, resume: bool = False, progress: bool = True, shard: bool = True,
+           finetune: FinetuneConfig | None = None):
     """Runs the GA.
 
     Args:
       key: int seed or typed key. Each run gets its own key (split from this one).
-      fitness_fn: population (batched Controller, P individuals) -> (P,) fitness; jittable.
+      fitness_fn: population (batched Controller, B individuals) -> (B,) fitness; jittable. With
+        ``runs`` it gets all runs' populations (of one device) at once, B = R * P, so it must
+        treat individuals independently.
       config, params: static configuration and dynamic hyper-parameters (paper defaults).
       generations: number of evaluated generations (the first evaluates the initial population).
       runs: None for one run, or the number of independent runs batched on a leading axis.
@@ -74,6 +136,11 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
       checkpoint: file written atomically after every chunk; with ``resume`` an existing one is
         continued, bit-identically to an uninterrupted run with the same arguments.
       shard: shard the runs axis over the devices when there are several.
+      finetune: Lamarckian gradient fine-tuning of the best consequents (see
+        :mod:`rfvjax.evolution.finetune`) every ``finetune.every`` generations and after the
+        last; ``fitness_fn`` must then be differentiable in the coefficients. The history
+        gets ``finetune_gain``: the per-run improvement of the best fitness, at the generations
+        where it ran (0 elsewhere).
 
     Returns:
       (final carry state, history): ``state`` is a :class:`GAState` (with a leading runs axis
@@ -94,15 +161,18 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         bparams = jax.tree.map(lambda a: jnp.broadcast_to(a, (runs,) + a.shape), params)
         carry = (states, bparams, jax.random.split(k_run, runs))
     done, history = 0, {}
-    meta = {"generations": generations, "runs": runs, "chunk": chunk, "pop_size": config.pop_size}
+    ft_meta = None if finetune is None else dataclasses.asdict(finetune)
+    meta = {"generations": generations, "runs": runs, "chunk": chunk, "pop_size": config.pop_size, "finetune": ft_meta}
     if checkpoint is not None and resume and Path(checkpoint).exists():
         carry, done, history, saved = ckpt.load(checkpoint, carry)
-        if saved.get("chunk") != chunk or saved.get("runs") != runs:
-            raise ckpt.CheckpointError(f"{checkpoint}: written with chunk={saved.get('chunk')}, runs={saved.get('runs')}; "
-                                       f"resume needs the same (got chunk={chunk}, runs={runs})")
+        if saved.get("chunk") != chunk or saved.get("runs") != runs or saved.get("finetune") != ft_meta:
+            raise ckpt.CheckpointError(
+                f"{checkpoint}: written with chunk={saved.get('chunk')}, runs={saved.get('runs')}, "
+                f"finetune={saved.get('finetune')}; resume needs the same (got chunk={chunk}, runs={runs}, "
+                f"finetune={ft_meta})")
         history = {k: list(np.moveaxis(v, -1, 0)) for k, v in history.items()}
-    if shard:
-        carry = _shard(carry, runs)
+    devices = _devices(runs, shard)
+    carry = _shard(carry, devices)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -110,7 +180,15 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         bar = tqdm(total=generations, initial=done, desc="generations", unit="gen")
     while done < generations:
         n = min(chunk, generations - done)
-        carry, metrics = make_chunk(fitness_fn, config, n, runs is not None)(carry)
+        if finetune is not None:  # chunks end where a fine-tuning is due
+            n = min(n, finetune.every - done % finetune.every)
+        carry, metrics = make_chunk(fitness_fn, config, n, runs is not None, devices)(carry)
+        if finetune is not None:
+            ft_gain = np.zeros(np.shape(metrics["best"]))
+            if (done + n) % finetune.every == 0 or done + n == generations:
+                carry, gain = make_refine(fitness_fn, config, finetune, runs is not None, devices)(carry)
+                ft_gain[..., -1] = np.asarray(gain)
+            metrics = {**metrics, "finetune_gain": ft_gain}
         for k, v in metrics.items():
             v = np.asarray(v)
             v = np.moveaxis(v, -1, 0) if runs is not None else v  # (gens, [runs])

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from rfvjax.controller import Controller, ControllerSpec
 from rfvjax.evolution import operators as ops
 
-__all__ = ["GAConfig", "GAParams", "GAState", "default_params", "init", "ask", "tell"]
+__all__ = ["GAConfig", "GAParams", "GAState", "default_params", "init", "ask", "tell", "revise"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,12 +182,10 @@ def _select(mask, a, b):
 def tell(key, population: Controller, fitness: jax.Array, state: GAState, params: GAParams, config: GAConfig):
     """Stores the evaluated population; returns (state, metrics)."""
     del key, params  # part of the ask/tell signature; this GA's tell is deterministic
-    score = _score(config, fitness)
-    i = jnp.argmax(score)
-    better = score[i] > _score(config, state.best_fitness)
-    best = jax.tree.map(lambda a, b: jnp.where(better, a[i], b), population, state.best)
-    best_fitness = jnp.where(better, fitness[i], state.best_fitness)
-    state = GAState(population, fitness, best, best_fitness, state.generation + 1)
+    i = jnp.argmax(_score(config, fitness))
+    state = revise(state, population, fitness, config)
+    state = state._replace(generation=state.generation + 1)
+    best_fitness = state.best_fitness
     finite = jnp.isfinite(fitness)
     metrics = {
         "best": fitness[i],
@@ -196,3 +194,15 @@ def tell(key, population: Controller, fitness: jax.Array, state: GAState, params
         "rules_mean": jnp.mean(jnp.sum(population.active, axis=1).astype(fitness.dtype)),
     }
     return state, metrics
+
+
+def revise(state: GAState, population: Controller, fitness: jax.Array, config: GAConfig) -> GAState:
+    """Replaces the evaluated population by a revised one (e.g. fine-tuned, see
+    :mod:`rfvjax.evolution.finetune`) with its fitness, keeping the best ever up to date. Not a
+    generation: the counter does not move."""
+    score = _score(config, fitness)
+    i = jnp.argmax(score)
+    better = score[i] > _score(config, state.best_fitness)
+    best = jax.tree.map(lambda a, b: jnp.where(better, a[i], b), population, state.best)
+    return state._replace(population=population, fitness=fitness, best=best,
+                          best_fitness=jnp.where(better, fitness[i], state.best_fitness))

@@ -1,0 +1,174 @@
+"""Plant closed-loop throughput: controller-steps/s of rfvjax against a NumPy/SciPy loop.
+
+The workload is the fitness evaluation of the plant task (paper section 5.1): every controller
+drives the plant for 250 steps against the reference, its memberships recomputed at every step.
+The baseline is the obvious NumPy/SciPy implementation: one ``scipy.spatial.Delaunay`` per
+controller, then per step ``find_simplex`` + barycentric weights + consequents + plant, in
+plain Python (one core). rfvjax runs whole populations in one jitted program (compacted warm
+dual simplex, ``rfvjax.controller.population_closed_loop``), one population on one device and
+50 runs x 50 sharded over the host devices (as ``rfvjax plant`` does).
+
+The controllers are GA-like (8 to 20 rules) plus the cube's corners, so scipy's hull covers the
+whole domain and both compute the same thing. Compile time apart; median of repeats. Appends to
+benchmarks/RESULTS.md unless --no-record.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from scipy.spatial import Delaunay  # noqa: E402
+
+try:
+    from benchmarks._record import record, table
+except ImportError:  # run as a script from benchmarks/
+    from _record import record, table
+
+BOUNDS = (-2.5, 2.5)
+
+
+def python_closed_loop(sites, coeffs, active, yr, lo=BOUNDS[0], hi=BOUNDS[1]):
+    """Plant + RFV controller (inputs [y_r(t+1), y_p(t)], one internal unit) in plain Python.
+
+    Returns y_p(1) .. y_p(T). Memberships from scipy's Delaunay of the active sites; the query
+    must lie in their hull (scipy has no answer outside it).
+    """
+    sites = np.asarray(sites, np.float64)[np.asarray(active, bool)]
+    coeffs = np.asarray(coeffs, np.float64)[np.asarray(active, bool)]
+    tri = Delaunay(sites)
+    n = sites.shape[1]
+    yp, yp_prev, h = 0.0, 0.0, 0.0
+    out = np.empty(len(yr))
+    clip = lambda v: min(max(v, 0.0), 1.0)  # noqa: E731
+    for t in range(len(yr)):
+        I = np.array([clip((yr[t] - lo) / (hi - lo)), clip((yp - lo) / (hi - lo)), clip(h)])
+        s = int(tri.find_simplex(I))
+        if s < 0:
+            raise ValueError(f"query {I} is outside the hull of the sites")
+        T = tri.transform[s]
+        b = T[:n] @ (I - T[n])
+        w = np.append(b, 1.0 - b.sum())
+        rules = tri.simplices[s]
+        O = w @ (coeffs[rules, :, 0] + coeffs[rules, :, 1:] @ I)
+        u, h = float(O[0]), float(O[1])
+        yp, yp_prev = yp * yp_prev * (yp + 2.5) / (1 + yp * yp + yp_prev * yp_prev) + u, yp
+        out[t] = yp
+    return out
+
+
+def population(rng, P, K=40):
+    """GA-like plant controllers: the cube's 8 corners + 0..12 random rules, N(0, 0.5) consequents."""
+    corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1])).reshape(3, -1).T
+    sites = rng.random((P, K, 3))
+    sites[:, :8] = corners
+    n_rules = rng.integers(8, 21, P)
+    active = np.arange(K)[None] < n_rules[:, None]
+    coeffs = rng.normal(0, 0.5, (P, K, 2, 4))
+    coeffs[:, :, 1, 0] += 0.5  # internal unit around the middle of its range
+    return sites, coeffs, active
+
+
+def _median_time(fn, repeats):
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def run(repeats=5, baseline_controllers=50):
+    import jax
+    import jax.numpy as jnp
+
+    from rfvjax.controller import Controller
+    from rfvjax.tasks import plant
+
+    spec = plant.make_spec()
+    yr = plant.reference()
+    rng = np.random.default_rng(0)
+    rows = []
+
+    # NumPy/SciPy baseline, one controller at a time.
+    s, c, a = population(rng, baseline_controllers)
+    t = _median_time(lambda: [python_closed_loop(s[i], c[i], a[i], yr) for i in range(len(s))], max(1, repeats // 2))
+    base = len(s) * plant.T / t
+    rows.append(["NumPy/SciPy loop (1 core)", len(s), "-", f"{base:,.0f}", "1.00x"])
+
+    def to_ctrl(s, c, a):
+        return Controller(jnp.asarray(s, jnp.float32), jnp.asarray(c, jnp.float32), jnp.asarray(a),
+                          jnp.zeros(a.shape, bool))
+
+    fit = plant.paper_fitness(spec)
+    for label, R in (("rfvjax, one population (1 device)", 1), ("rfvjax, 50 runs x 50 sharded", 50)):
+        P = 50 * R
+        pop = to_ctrl(*population(rng, P))
+        devices = jax.devices() if R > 1 else jax.devices()[:1]
+        if len(devices) > 1 and R % len(devices) == 0:
+            mesh = jax.sharding.Mesh(np.array(devices), ("runs",))
+            spec_p = jax.sharding.PartitionSpec("runs")
+            f = jax.jit(jax.shard_map(fit, mesh=mesh, in_specs=spec_p, out_specs=spec_p, check_vma=False))
+            pop = jax.device_put(pop, jax.sharding.NamedSharding(mesh, spec_p))
+        else:
+            f = jax.jit(fit)
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(pop))
+        compile_s = time.perf_counter() - t0
+        t = _median_time(lambda: jax.block_until_ready(f(pop)), repeats)
+        rate = P * plant.T / t
+        rows.append([label, P, f"{compile_s:.1f}", f"{rate:,.0f}", f"{rate / base:.2f}x"])
+    return rows
+
+
+def protocol_table(paths) -> str:
+    """Table 1 rows from ``rfvjax plant`` results folders (their summary.json), paper first."""
+    import json
+
+    from rfvjax.tasks.plant import PAPER_TABLE1
+
+    rows = [[f"{k} (paper)", "50 x 1200", f"{v['mean']:.4f}", "", f"{v['best']:.4f}", "", "", ""]
+            for k, v in PAPER_TABLE1.items()]
+    for p in paths:
+        s = json.loads((Path(p) / "summary.json").read_text())
+        r, pr = s["rms"], s["protocol"]
+        ft = s["finetune"]
+        label = s["method"] + (f" (every {ft['every']}, {ft['steps']} Adam steps, top {ft['top']}, lr {ft['learning_rate']})"
+                               if ft else "")
+        rows.append([label, f"{pr['runs']} x {pr['generations']}", f"{r['mean']:.4f}", f"{r['median']:.4f}",
+                     f"{r['best']:.4f}", f"{r['worst']:.4f}", f"{s['best_rms_held_out']:.4f}",
+                     f"{s['wall_time_s'] / 60:.1f}"])
+    return table(["method", "runs x gens", "mean RMS", "median", "best", "worst", "best, held-out ref.",
+                  "wall min"], rows)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-record", action="store_true")
+    ap.add_argument("--protocol", nargs="+", metavar="RESULTS_DIR",
+                    help="instead: tabulate finished `rfvjax plant` results folders (Table 1)")
+    a = ap.parse_args(argv)
+    if a.protocol:
+        text = protocol_table(a.protocol)
+        print(text)
+        if not a.no_record:
+            record("Plant protocol (paper Table 1)", text,
+                   {"command": "rfvjax plant [--finetune]; python -m benchmarks.bench_plant --protocol DIRS"})
+        return
+    rows = run(a.repeats)
+    text = table(["implementation", "controllers", "compile s", "controller-steps/s", "vs baseline"], rows)
+    print(text)
+    if not a.no_record:
+        record("Plant closed loop: controller-steps/s (250 steps, K=40, float32)", text,
+               {"repeats": a.repeats, "command": "python -m benchmarks.bench_plant"})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Experiments of the paper, each a protocol that writes a results folder."""

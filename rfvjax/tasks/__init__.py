@@ -1,0 +1,1 @@
+"""Tasks: environments and fitness functions the engine evolves controllers for."""
