@@ -28,6 +28,21 @@ def _key(key):
     return key
 
 
+def _runs_mesh(devices: int):
+    return jax.sharding.Mesh(np.array(jax.devices()[:devices]), ("runs",))
+
+
+def _per_device(fn, devices: int):
+    """``fn`` on each device's block of the leading runs axis (``shard_map``); ``fn`` itself
+    when there is one device."""
+    if devices < 2:
+        return fn
+    spec = jax.sharding.PartitionSpec("runs")
+    # check_vma=False: task functions are written for one device and start loops from
+    # constants, which the varying-axes type check would reject.
+    return jax.shard_map(fn, mesh=_runs_mesh(devices), in_specs=spec, out_specs=spec, check_vma=False)
+
+
 @functools.lru_cache(maxsize=64)
 def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, devices: int = 1):
     """A jitted function advancing the carry (state, params, key) by ``length`` generations.
@@ -48,13 +63,7 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
         flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), pop)
         return fitness_fn(flat).reshape(R, -1)
 
-    evaluate = flat_fitness
-    if runs and devices > 1:
-        mesh = jax.sharding.Mesh(np.array(jax.devices()[:devices]), ("runs",))
-        spec = jax.sharding.PartitionSpec("runs")
-        # check_vma=False: fitness functions are written for one device and start loops from
-        # constants, which the varying-axes type check would reject.
-        evaluate = jax.shard_map(flat_fitness, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    evaluate = _per_device(flat_fitness, devices) if runs else flat_fitness
 
     def one_gen(carry, _):
         state, params, key = carry
@@ -86,10 +95,8 @@ def make_refine(fitness_fn: Callable, config: GAConfig, ft: FinetuneConfig, runs
         pop, fit, gain = finetune(fitness_fn, state.population, state.fitness, ft, config.maximize)
         return jax.vmap(lambda s, p, f: revise(s, p, f, config))(state, pop, fit), gain
 
-    if runs and devices > 1:
-        mesh = jax.sharding.Mesh(np.array(jax.devices()[:devices]), ("runs",))
-        spec = jax.sharding.PartitionSpec("runs")
-        local = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    if runs:
+        local = _per_device(local, devices)
 
     def refine(carry):
         state, params, key = carry
@@ -112,8 +119,7 @@ def _shard(carry, devices):
     """Shards the leading runs axis of every carry array over ``devices`` devices."""
     if devices < 2:
         return carry
-    mesh = jax.sharding.Mesh(np.array(jax.devices()[:devices]), ("runs",))
-    sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
+    sh = jax.sharding.NamedSharding(_runs_mesh(devices), jax.sharding.PartitionSpec("runs"))
     return jax.device_put(carry, sh)
 
 
