@@ -56,17 +56,15 @@ bit-for-bit. Files are written atomically (temporary file in the same folder, fs
 
 from __future__ import annotations
 
-import contextlib
 import json
-import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
 import jax.numpy as jnp
 import numpy as np
 
+from rfvjax._jsonio import DataFileError, atomic_write, read_json
+from rfvjax._jsonio import array as _array, int_ as _int, kind as _kind, number as _number, object_ as _object
 from rfvjax.controller import Controller, ControllerSpec
 
 __all__ = ["FORMAT", "VERSION", "RuleFileError", "to_dict", "from_dict", "save", "load", "apriori_khepera_path"]
@@ -85,94 +83,20 @@ _SIZE_OF = {"input_low": "n_inputs", "input_high": "n_inputs", "internal_low": "
             "internal_names": "n_internal"}  # which spec dimension each per-unit list has
 
 
-class RuleFileError(ValueError):
+class RuleFileError(DataFileError):
     """A rule file (or rule dict) is malformed; the message names the key or rule at fault."""
 
 
-class _NonFinite:
-    """Stands in for a NaN/Infinity token while parsing, so validation can say where it was."""
-
-    __slots__ = ("token",)
-
-    def __init__(self, token: str):
-        self.token = token
-
-    def __repr__(self):
-        return self.token
-
-
-def _no_duplicates(pairs):
-    # json would keep only the last of two equal keys; in a hand-edited file that hides a mistake.
-    d = {}
-    for k, v in pairs:
-        if k in d:
-            raise RuleFileError(f"duplicate key {k!r} in a JSON object")
-        d[k] = v
-    return d
-
-
-def _kind(v) -> str:
-    """The JSON name of a value's type, for error messages."""
-    if isinstance(v, bool):
-        return f"boolean {str(v).lower()}"
-    if v is None:
-        return "null"
-    if isinstance(v, str):
-        return "a string"
-    if isinstance(v, dict):
-        return "an object"
-    if isinstance(v, (list, tuple)):
-        return "an array"
-    if isinstance(v, _NonFinite):
-        return v.token
-    return type(v).__name__
-
-
-def _object(v, where: str, required, optional=()) -> dict:
-    if not isinstance(v, dict):
-        raise RuleFileError(f"{where}: expected an object, got {_kind(v)}")
-    allowed = set(required) | set(optional)
-    unknown = sorted(str(k) for k in v if k not in allowed)
-    if unknown:
-        raise RuleFileError(f"{where}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(allowed))})")
-    for k in required:
-        if k not in v:
-            raise RuleFileError(f"{where}: missing key {k!r}")
-    return v
-
-
-def _array(v, where: str, length: int | None = None, what: str = "") -> list:
-    if not isinstance(v, (list, tuple)):
-        raise RuleFileError(f"{where}: expected an array, got {_kind(v)}")
-    if length is not None and len(v) != length:
-        raise RuleFileError(f"{where}: has {len(v)} entries, expected {length}{f' ({what})' if what else ''}")
-    return list(v)
-
-
-def _number(v, where: str) -> float:
-    if isinstance(v, _NonFinite):
-        raise RuleFileError(f"{where}: {v.token} is not allowed (numbers must be finite)")
-    # bool is an int subclass in Python; `true` where a number belongs is a mistake, not a 1.
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise RuleFileError(f"{where}: expected a number, got {_kind(v)}")
-    try:
-        f = float(v)
-    except OverflowError:
-        raise RuleFileError(f"{where}: {v} is too large for a float") from None
-    if not math.isfinite(f):
-        raise RuleFileError(f"{where}: {f} is not allowed (numbers must be finite, no NaN or Infinity)")
-    return f
-
-
-def _int(v, where: str, minimum: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise RuleFileError(f"{where}: expected an integer, got {_kind(v)}")
-    if v < minimum:
-        raise RuleFileError(f"{where}: must be >= {minimum}, got {v}")
-    return v
-
-
 def _parse(d: Any, spec: ControllerSpec | None):
+    try:
+        return _parse_checked(d, spec)
+    except RuleFileError:
+        raise
+    except DataFileError as e:  # the shared helpers raise the generic error
+        raise RuleFileError(str(e)) from None
+
+
+def _parse_checked(d: Any, spec: ControllerSpec | None):
     """Validates a rule dict; returns (spec to use, [(site, coeffs, frozen), ...]) of plain floats."""
     _object(d, "top level", _TOP_REQUIRED, _TOP_OPTIONAL)
     if d["format"] != FORMAT:
@@ -318,6 +242,11 @@ def _iter_json(obj, level: int = 0) -> Iterator[str]:
         yield json.dumps(obj, ensure_ascii=False, allow_nan=False)
 
 
+def _lines(d):
+    yield from _iter_json(d)
+    yield "\n"
+
+
 def save(path, spec: ControllerSpec, ctrl: Controller, names: dict | None = None,
          description: str | None = None) -> None:
     """Writes the controller's active rules to ``path`` atomically (see :func:`to_dict` for args).
@@ -327,45 +256,12 @@ def save(path, spec: ControllerSpec, ctrl: Controller, names: dict | None = None
     the old file untouched and no temporary file behind.
     """
     d = to_dict(spec, ctrl, names=names, description=description)  # validate before touching the disk
-    path = Path(path)
-    # mkstemp creates 0600 files; keep an existing file's mode, else use the usual 0644.
-    mode = path.stat().st_mode & 0o7777 if path.exists() else 0o644
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            for chunk in _iter_json(d):
-                fh.write(chunk)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    # Make the rename itself durable; not every platform can open a directory.
-    with contextlib.suppress(OSError):
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+    atomic_write(path, _lines(d))
 
 
 def load(path, spec: ControllerSpec | None = None, dtype=jnp.float32) -> tuple[ControllerSpec, Controller]:
     """Reads and validates a rule file; returns (spec, controller). See the module docstring."""
-    raw = Path(path).read_bytes()
-    try:
-        d = json.loads(raw.decode("utf-8"), parse_constant=_NonFinite, object_pairs_hook=_no_duplicates)
-    except UnicodeDecodeError as e:
-        raise RuleFileError(f"{path}: not valid JSON (not UTF-8 text: {e})") from None
-    except json.JSONDecodeError as e:
-        raise RuleFileError(f"{path}: not valid JSON ({e})") from None
-    except RecursionError:
-        raise RuleFileError(f"{path}: not valid JSON (nested too deeply)") from None
-    except RuleFileError as e:
-        raise RuleFileError(f"{path}: {e}") from None
+    d = read_json(path, RuleFileError)
     try:
         return from_dict(d, spec=spec, dtype=dtype)
     except RuleFileError as e:
