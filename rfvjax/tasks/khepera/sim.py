@@ -1,0 +1,318 @@
+"""Populations of Khepera robots in MuJoCo MJX, driven by RFV controllers, and the paper's fitness.
+
+Fitness (paper section 5.2, maximised, in [0, 1])::
+
+    fitness = 1 / (e s) sum_scenarios sum_t v(t) (1 - a(t)) (1 - d(t))
+
+with these normalisations:
+
+* ``v(t)``: forward speed from both motors, ``clip((m_left + m_right) / 2, 0, 1)`` of the
+  commands as fractions of full speed (turning on the spot or reversing earns nothing).
+* ``a(t)``: the largest of the eight normalised proximity readings (1 = touching).
+* ``d(t)``: geodesic distance from the robot to the target through the corridors, divided by
+  the largest such distance in the maze (:attr:`Scenario.max_distance`), so it lies in [0, 1]
+  and a wrong turn leads away from the target. (Dividing by the start's distance instead would
+  make ``d(0) = 1`` and cap any controller near 0.6; the paper's best of 0.87 implies a
+  normaliser well above the start's distance.)
+* Accumulation stops after the first bump (the robot's sphere penetrates a wall: an MJX
+  contact with ``dist < 0``) or after ``s`` steps.
+
+Timing: a control step is one MuJoCo step of 0.1 s (:mod:`.mjcf`). Sensors are read where
+``mj_step`` computes them, at the start of a physics step, so the controller acts on readings
+one control period old, exactly as a native MuJoCo loop would. 500 steps are 50 s: the
+shortest route is 2.1 m, 26 s at full speed.
+
+Layout: a population of P controllers runs on E scenarios as one batch of P x E robots (robot
+``b`` is controller ``b // E`` on scenario ``b % E``); MJX is vmapped over the batch and the
+controllers' inference runs in the same ``lax.scan`` (:func:`rfvjax.controller.population_closed_loop`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
+from rfvjax.tasks.khepera import mjcf, robot
+from rfvjax.tasks.khepera.scenario import RASTER
+
+__all__ = ["TaskConfig", "World", "Env", "make_world", "make_spec", "contact_distances", "evaluate",
+           "fitness_fn", "run_policy", "Evaluation"]
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    """Static settings of an evaluation (hashable: jit treats it as a constant).
+
+    Attributes:
+      steps: control steps per scenario (the paper's s = 500).
+      sensor_noise: std of Gaussian noise added to every normalised reading (0 = off).
+      motor_noise: std of Gaussian noise added to both motor commands (0 = off).
+    """
+
+    steps: int = 500
+    sensor_noise: float = 0.0
+    motor_noise: float = 0.0
+
+    def __post_init__(self):
+        if self.steps < 1:
+            raise ValueError(f"steps must be >= 1, got {self.steps}")
+        if not (self.sensor_noise >= 0 and self.motor_noise >= 0):
+            raise ValueError("sensor_noise and motor_noise must be >= 0")
+
+    @property
+    def noisy(self) -> bool:
+        return self.sensor_noise > 0 or self.motor_noise > 0
+
+
+class World(NamedTuple):
+    """The MJX model of the shared arena and the per-scenario data (leading axis E)."""
+
+    mx: object  # mjx.Model
+    start: jax.Array  # (E, 3) x, y, heading
+    lamps: jax.Array  # (E, N, 2)
+    lamp_on: jax.Array  # (E, N) bool
+    origin: jax.Array  # (E, 2) of the distance raster
+    field: jax.Array  # (E, H, W) geodesic distance to the target, m
+    max_distance: jax.Array  # (E,) normaliser of d(t), m
+    site_ids: jax.Array  # (9,) int32: the robot's centre site, then sensor sites S0..S7
+    boxes: tuple  # robot.wall_boxes of the shared walls: centres, axes, half sizes, each (W, 2)
+
+
+class Env(NamedTuple):
+    """One robot's state in the closed loop."""
+
+    d: object  # mjx.Data
+    sid: jax.Array  # () int32 scenario index
+    alive: jax.Array  # () bool: no bump yet
+    acc: jax.Array  # () accumulated fitness terms
+    prox: jax.Array  # (8,) normalised proximity, as the controller will see it
+    lum: jax.Array  # (8,) normalised light
+    key: jax.Array  # typed PRNG key (used only with noise)
+
+
+class Evaluation(NamedTuple):
+    fitness: jax.Array  # (P,) mean over scenarios
+    per_scenario: jax.Array  # (P, E)
+    bumped: jax.Array  # (P, E) bool
+    trajectory: dict | None  # with record=True: arrays (P, E, T, ...), see :func:`evaluate`
+
+
+_ROBOT_BODY = 1  # the robot is the first body after the world (checked in make_world)
+
+
+def make_spec(capacity: int = 32, refactor_every: int = 64) -> ControllerSpec:
+    """The paper's controller shape: 5 inputs [L, C, R, B, G] in [0, 1], 2 motors, 1 internal unit."""
+    return ControllerSpec(n_inputs=5, n_outputs=2, n_internal=1, capacity=capacity, input_low=(0.0,) * 5,
+                          input_high=(1.0,) * 5, refactor_every=refactor_every)
+
+
+def make_world(scenarios, dtype=jnp.float32, **mjcf_kw) -> World:
+    """Builds the MJX model of the scenarios' shared arena and stacks their data.
+
+    All scenarios must have the same walls and bounds (one model serves them all, as in the
+    generated family); lamps are padded with lamps that are off.
+    """
+    from mujoco import mjx
+
+    scenarios = list(scenarios)
+    if not scenarios:
+        raise ValueError("make_world needs at least one scenario")
+    first = scenarios[0]
+    for sc in scenarios[1:]:
+        if not first.same_walls(sc) or sc.bounds != first.bounds:
+            raise ValueError(f"scenarios evaluated together must share walls and bounds: {sc.name!r} differs "
+                             f"from {first.name!r}")
+    miss = mjcf.broadphase_misses(first, mjcf_kw.get("max_pairs", mjcf.MAX_PAIRS), n=20_000)
+    if miss > 0:
+        raise ValueError(f"MJX's broad phase would drop a touching wall at {miss:.2%} of positions in this arena; "
+                         "pass a larger max_pairs")
+    m = mjcf.model(first, rangefinders=False, **mjcf_kw)
+    mx = mjx.put_model(m)
+    N = max(1, max(len(sc.lamps) for sc in scenarios))
+    lamps = np.zeros((len(scenarios), N, 2))
+    on = np.zeros((len(scenarios), N), bool)
+    for i, sc in enumerate(scenarios):
+        lamps[i, :len(sc.lamps)], on[i, :len(sc.lamps)] = sc.lamps, sc.lamp_on
+    fields = [sc.distance_field for sc in scenarios]
+    f = lambda a: jnp.asarray(np.asarray(a), dtype)  # noqa: E731
+    return World(mx=mx, start=f([sc.start for sc in scenarios]), lamps=f(lamps), lamp_on=jnp.asarray(on),
+                 origin=f([o for o, _ in fields]), field=f([fl for _, fl in fields]),
+                 max_distance=f([sc.max_distance for sc in scenarios]), site_ids=jnp.asarray(_site_ids(m), jnp.int32),
+                 boxes=tuple(f(a) for a in robot.wall_boxes(first.walls, first.wall_thickness)))
+
+
+def _site_ids(m):
+    import mujoco
+
+    if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "robot") != _ROBOT_BODY:
+        raise AssertionError("the robot must be body 1 of the generated MJCF")
+    return [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n) for n in ["centre"] + [f"S{i}" for i in range(8)]]
+
+
+def contact_distances(d) -> jax.Array:
+    """Signed distances of the MJX contact slots (ncon,); < 0 means penetration.
+
+    In mujoco-mjx 3.17 contacts live under the private ``Data._impl.contact``; this is the one
+    place that reads them (a test fails loudly if the layout changes). Every slot is a robot-wall
+    pair here (walls are static, so they never collide with each other).
+    """
+    return d._impl.contact.dist
+
+
+def _geodesic(world: World, sid, xy):
+    origin, field = world.origin[sid], world.field[sid]
+    H, W = field.shape
+    u = (xy - origin) / RASTER
+    i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, jnp.array([W - 2, H - 2]))
+    f = jnp.clip(u - i0, 0.0, 1.0)
+    x0, y0 = i0[0], i0[1]
+    top = field[y0, x0] * (1 - f[0]) + field[y0, x0 + 1] * f[0]
+    bot = field[y0 + 1, x0] * (1 - f[0]) + field[y0 + 1, x0 + 1] * f[0]
+    return top * (1 - f[1]) + bot * f[1]
+
+
+def _sense(world: World, config: TaskConfig, d, sid, key):
+    """(prox (8,), light (8,), key) from a Data whose derived fields are up to date."""
+    ids = world.site_ids
+    xy = d.site_xpos[ids[1:], :2]
+    axis = d.site_xmat[ids[1:]].reshape(8, 3, 3)[:, :2, 2]
+    centre = d.site_xpos[ids[0], :2]
+    lamps = world.lamps[sid]
+    # One batch of rays: the eight IR axes (unit length, so t is metres), then the robot's centre
+    # to each lamp (t in units of that distance: a wall before t = 1 hides the lamp).
+    t = robot.cast(jnp.concatenate([xy, jnp.broadcast_to(centre, lamps.shape)]),
+                   jnp.concatenate([axis, lamps - centre]), world.boxes, jnp)
+    prox = robot.proximity(t[:8], jnp)
+    lum = robot.light(xy, axis, lamps, world.lamp_on[sid], t[8:] >= 1.0, jnp)
+    if config.sensor_noise > 0:
+        key, k = jax.random.split(key)
+        noise = config.sensor_noise * jax.random.normal(k, (2, 8), prox.dtype)
+        prox, lum = jnp.clip(prox + noise[0], 0, 1), jnp.clip(lum + noise[1], 0, 1)
+    return prox, lum, key
+
+
+def _init_env(world: World, config: TaskConfig, sid, key) -> Env:
+    from mujoco import mjx
+
+    d = mjx.make_data(world.mx)
+    d = mjx.forward(world.mx, d.replace(qpos=world.start[sid].astype(d.qpos.dtype)))
+    prox, lum, key = _sense(world, config, d, sid, key)
+    alive = ~jnp.any(contact_distances(d) < 0)
+    return Env(d, sid, alive, jnp.zeros((), d.qpos.dtype), prox, lum, key)
+
+
+def _loop(world: World, config: TaskConfig, record: bool):
+    from mujoco import mjx
+
+    def observe(env: Env):
+        return robot.inputs(env.prox, env.lum, jnp)
+
+    def advance(env: Env, y):
+        key = env.key
+        motors = jnp.clip(y, -1.0, 1.0)
+        if config.motor_noise > 0:
+            key, k = jax.random.split(key)
+            motors = jnp.clip(motors + config.motor_noise * jax.random.normal(k, (2,), motors.dtype), -1.0, 1.0)
+        xy = env.d.qpos[:2]
+        v = jnp.clip(jnp.mean(motors), 0.0, 1.0)
+        a = jnp.max(env.prox)
+        dist = jnp.clip(_geodesic(world, env.sid, xy) / world.max_distance[env.sid], 0.0, 1.0)
+        acc = env.acc + jnp.where(env.alive, v * (1 - a) * (1 - dist), 0.0)
+        ctrl = jnp.concatenate([motors * robot.MAX_SPEED, jnp.zeros((1,), motors.dtype)]).astype(env.d.ctrl.dtype)
+        d = mjx.step(world.mx, env.d.replace(ctrl=ctrl))
+        alive = env.alive & ~jnp.any(contact_distances(d) < 0)
+        prox, lum, key = _sense(world, config, d, env.sid, key)
+        rec = (env.d.qpos, motors, env.alive, dist) if record else ()
+        return Env(d, env.sid, alive, acc, prox, lum, key), rec
+
+    return observe, advance
+
+
+def _keys(key, n):
+    if key is None:
+        key = jax.random.key(0)
+    elif not jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
+        key = jax.random.wrap_key_data(key)
+    return jax.random.split(key, n)
+
+
+def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskConfig = TaskConfig(),
+             key: jax.Array | None = None, *, record: bool = False) -> Evaluation:
+    """Runs every controller of ``pop`` (leading axis P) on every scenario of ``world``.
+
+    Pure and jittable (jit it with ``spec``, ``config`` and ``record`` static). ``key`` drives
+    the optional noise and is required when the config has any.
+
+    Returns:
+      :class:`Evaluation`. With ``record``, ``trajectory`` holds (P, E, T, ...) arrays: ``pose``
+      (x, y, heading) at each control step, ``motors`` (2) as commanded, ``inputs`` (5) the
+      controller saw, ``h`` (1) the internal unit produced, ``alive`` and ``d`` (normalised
+      distance to the target).
+    """
+    if config.noisy and key is None:
+        raise ValueError("a TaskConfig with noise needs an explicit key")
+    P, E = pop.sites.shape[0], world.start.shape[0]
+    rep = jax.tree.map(lambda a: jnp.repeat(a, E, axis=0), pop)
+    sid = jnp.tile(jnp.arange(E, dtype=jnp.int32), P)
+    env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _keys(key, P * E))
+    observe, advance = _loop(world, config, record)
+    if record:
+        # Inputs are recorded from the observation the controller acts on.
+        def advance_rec(env, y):
+            env2, rec = advance(env, y)
+            return env2, rec + (observe(env),)
+    envT, recs, hs, _ = population_closed_loop(spec, rep, observe, advance_rec if record else advance, env0,
+                                               config.steps)
+    per = (envT.acc / config.steps).reshape(P, E)
+    traj = None
+    if record:
+        pose, motors, alive, dist, inputs = recs
+        shape = lambda a: a.reshape((P, E) + a.shape[1:])  # noqa: E731
+        traj = {"pose": shape(pose), "motors": shape(motors), "alive": shape(alive), "d": shape(dist),
+                "inputs": shape(inputs), "h": shape(hs)}
+    return Evaluation(per.mean(axis=1), per, ~envT.alive.reshape(P, E), traj)
+
+
+def fitness_fn(world: World, spec: ControllerSpec, config: TaskConfig = TaskConfig()):
+    """A fitness function for :func:`rfvjax.evolution.evolve`: population -> (P,) fitness (maximise)."""
+    if config.noisy:
+        raise ValueError("fitness_fn runs noise-free; use evaluate() with a key for noisy evaluations")
+
+    def fitness(pop):
+        return evaluate(world, spec, pop, config).fitness
+
+    return fitness
+
+
+def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(), key=None):
+    """Runs a hand-written ``policy(inputs (5,), memory) -> (motors (2,), memory)`` on every
+    scenario (jittable with ``policy`` and ``config`` static).
+
+    Returns (fitness (E,), bumped (E,), trajectory dict of (E, T, ...) arrays: ``pose``,
+    ``motors``, ``alive``, ``d``, ``inputs``, ``memory``).
+    """
+    E = world.start.shape[0]
+    env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(jnp.arange(E, dtype=jnp.int32), _keys(key, E))
+    observe, advance = _loop(world, config, True)
+    mem0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (E,) + jnp.shape(a)), memory0)
+
+    def one(env, mem):
+        x = observe(env)
+        y, mem = policy(x, mem)
+        env, rec = advance(env, y)
+        return env, mem, rec + (x, mem)
+
+    def body(carry, _):
+        env, mem = carry
+        env, mem, rec = jax.vmap(one)(env, mem)
+        return (env, mem), rec
+
+    (envT, _), recs = jax.lax.scan(body, (env0, mem0), None, length=config.steps)
+    pose, motors, alive, dist, inputs, mem = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs)
+    traj = {"pose": pose, "motors": motors, "alive": alive, "d": dist, "inputs": inputs, "memory": mem}
+    return envT.acc / config.steps, ~envT.alive, traj
