@@ -64,20 +64,21 @@ def proximity(reading, xp=np):
 def light(sensor_xy, sensor_dir, lamps, lamp_on, visible, xp=np):
     """Normalised ambient light of each sensor.
 
-    Args:
-      sensor_xy: (S, 2) sensor positions, world frame.
-      sensor_dir: (S, 2) unit sensor axes, world frame.
-      lamps: (N, 2) lamp positions. lamp_on: (N,) bool. visible: (N,) bool, not hidden by a wall.
+    Args (any leading batch axes, shared by all arguments):
+      sensor_xy: (..., S, 2) sensor positions, world frame.
+      sensor_dir: (..., S, 2) unit sensor axes, world frame.
+      lamps: (..., N, 2) lamp positions. lamp_on: (..., N) bool. visible: (..., N) bool, not
+        hidden by a wall.
 
     Returns:
-      (S,) light readings in [0, 1].
+      (..., S) light readings in [0, 1].
     """
-    v = lamps[None, :, :] - sensor_xy[:, None, :]  # (S, N, 2)
+    v = lamps[..., None, :, :] - sensor_xy[..., :, None, :]  # (..., S, N, 2)
     dist = xp.sqrt(xp.sum(v * v, axis=-1))
-    cos = xp.sum(v * sensor_dir[:, None, :], axis=-1) / xp.maximum(dist, 1e-9)
+    cos = xp.sum(v * sensor_dir[..., :, None, :], axis=-1) / xp.maximum(dist, 1e-9)
     alpha = xp.arccos(xp.clip(cos, -1.0, 1.0))
     gain = xp.where(alpha < LIGHT_HALF_ANGLE, xp.cos(1.5 * alpha), 0.0) * xp.maximum(0.0, 1.0 - dist / LIGHT_RANGE)
-    return xp.clip(xp.sum(xp.where((lamp_on & visible)[None, :], gain, 0.0), axis=-1), 0.0, 1.0)
+    return xp.clip(xp.sum(xp.where((lamp_on & visible)[..., None, :], gain, 0.0), axis=-1), 0.0, 1.0)
 
 
 def inputs(prox, lum, xp=np):

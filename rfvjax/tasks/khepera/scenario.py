@@ -183,7 +183,7 @@ def _parse(d: Any) -> Scenario:
     sc = Scenario(name=d.get("name", ""), description=d.get("description", ""), bounds=(lo_x, lo_y, hi_x, hi_y),
                   wall_thickness=th, walls=W, lamps=np.array(lamps).reshape(-1, 2), lamp_on=np.array(on, bool),
                   start=start, target=target, intersections=np.array(inter).reshape(-1, 2), turns=tuple(turns))
-    if not np.isfinite(sc.path_length):
+    if not sc._geo[3]:
         raise ScenarioError("target: not reachable from the start without crossing a wall")
     return sc
 
@@ -266,8 +266,10 @@ def _distance_field(sc: Scenario):
     # Free space that does not connect to the target (outside the maze) is "as far as it gets".
     finite = np.isfinite(field)
     dmax = float(field[finite].max())
+    sj, si = np.round((sc.start[:2] - origin) / RASTER).astype(int)[::-1]
+    start_reached = bool(finite[min(max(sj, 0), ny - 1), min(max(si, 0), nx - 1)])
     field[~finite] = dmax
-    return origin, field, dmax
+    return origin, field, dmax, start_reached
 
 
 def geodesic(sc: Scenario, p: np.ndarray) -> np.ndarray:

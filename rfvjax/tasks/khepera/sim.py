@@ -41,7 +41,7 @@ from rfvjax.tasks.khepera import mjcf, robot
 from rfvjax.tasks.khepera.scenario import RASTER
 
 __all__ = ["TaskConfig", "World", "Env", "make_world", "make_spec", "contact_distances", "evaluate",
-           "fitness_fn", "run_policy", "Evaluation"]
+           "fitness_fn", "run_policy", "Evaluation", "evaluate_jit", "run_policy_jit"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -316,3 +316,9 @@ def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(),
     pose, motors, alive, dist, inputs, mem = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs)
     traj = {"pose": pose, "motors": motors, "alive": alive, "d": dist, "inputs": inputs, "memory": mem}
     return envT.acc / config.steps, ~envT.alive, traj
+
+
+# Shared compiled entry points: tests, benchmarks and notebooks that call these with the same
+# shapes reuse one compilation.
+evaluate_jit = jax.jit(evaluate, static_argnames=("spec", "config", "record"))
+run_policy_jit = jax.jit(run_policy, static_argnames=("policy", "config"))

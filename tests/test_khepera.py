@@ -1,0 +1,323 @@
+"""The Khepera task against trusted references: native MuJoCo C, mj_ray, the documented sensor
+curves, and hand-written controllers that show the task needs memory.
+
+Compile time dominates on CPU, so every MJX program here is one of three shared compilations:
+one run_policy program (a dispatcher policy covers all hand-written controllers and replayed
+controls, on the eight-scenario world), one evaluate program (P = 2 controllers, 2 scenarios,
+80 steps) and one noisy run_policy program.
+"""
+
+import dataclasses
+import itertools
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from rfvjax import controller as C
+from rfvjax import delaunay
+from rfvjax.tasks.khepera import mjcf, native, policies, robot, scenario as S, sim
+
+FAMILY = S.family()
+WORLD8 = sim.make_world(FAMILY)
+CFG500 = sim.TaskConfig(steps=500)
+T_REPLAY = 300
+_rng = np.random.default_rng(1)
+REPLAY = np.ones((len(FAMILY), T_REPLAY, 2))  # forward, veer left into the wall, then random wheels
+REPLAY[:, 40:60] = [0.3, 1.0]
+REPLAY[:, 60:100] = [1.0, 0.8]
+REPLAY[1::2, 100:] = _rng.uniform(-1, 1, (len(FAMILY) // 2, T_REPLAY - 100, 2))
+_REPLAY = jnp.asarray(np.pad(REPLAY, ((0, 0), (0, 500 - T_REPLAY), (0, 0))), jnp.float32)
+MODES = {"braitenberg": 0, "light_memory": 1, "memoryless": 2, "replay": 3}
+
+
+def _dispatch(x, mem):
+    """Memory (flag, turning, mode, t, scenario): one compiled program runs every hand-written
+    controller and the replayed control sequences."""
+    mode, t, e = mem[2].astype(jnp.int32), mem[3].astype(jnp.int32), mem[4].astype(jnp.int32)
+
+    def replay(x, m):
+        return _REPLAY[e, t], m
+
+    y, m2 = jax.lax.switch(mode, [policies.braitenberg, policies.light_memory, policies.memoryless, replay],
+                           x, mem[:2])
+    return y, jnp.concatenate([m2, mem[2:3], mem[3:4] + 1, mem[4:5]])
+
+
+@jax.jit
+def _run_all(world, mode):
+    E = world.start.shape[0]
+    mem0 = jnp.zeros((5,), jnp.float32).at[2].set(mode)
+    # run_policy broadcasts one initial memory; the scenario index is filled in per robot.
+    fit, bumped, tr = _run_scenarios(world, mem0, E)
+    return fit, bumped, tr
+
+
+def _run_scenarios(world, mem0, E):
+    env0 = jax.vmap(lambda s, k: sim._init_env(world, CFG500, s, k))(jnp.arange(E, dtype=jnp.int32),
+                                                                    jax.random.split(jax.random.key(0), E))
+    observe, advance = sim._loop(world, CFG500, True)
+    mem0 = jnp.broadcast_to(mem0, (E, 5)).at[:, 4].set(jnp.arange(E, dtype=jnp.float32))
+
+    def one(env, mem):
+        x = observe(env)
+        y, mem = _dispatch(x, mem)
+        env, rec = advance(env, y)
+        return env, mem, rec + (x, mem)
+
+    def body(carry, _):
+        env, mem = carry
+        env, mem, rec = jax.vmap(one)(env, mem)
+        return (env, mem), rec
+
+    (envT, _), recs = jax.lax.scan(body, (env0, mem0), None, length=CFG500.steps)
+    pose, motors, alive, dist, inputs, mem = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs)
+    return envT.acc / CFG500.steps, ~envT.alive, {"pose": pose, "alive": alive, "inputs": inputs, "memory": mem}
+
+
+_RUNS = {}
+
+
+def run(mode: str):
+    if mode not in _RUNS:
+        _RUNS[mode] = jax.tree.map(np.asarray, _run_all(WORLD8, MODES[mode]))
+    return _RUNS[mode]
+
+
+# --- scenarios -----------------------------------------------------------------------------
+
+def test_family_is_the_papers_task():
+    assert [sc.name for sc in FAMILY] == ["".join(p) for p in itertools.product("LR", repeat=3)]
+    assert set(S.TRAIN) | set(S.HELD_OUT) == {sc.name for sc in FAMILY} and len(S.TRAIN) == 4
+    for sc in FAMILY:
+        assert FAMILY[0].same_walls(sc)
+        assert [t[0].upper() for t in sc.turns] == list(sc.name)
+        assert list(sc.lamp_on) == [t == "left" for t in sc.turns]
+        # Each lamp is out of sight (beyond 25 cm) at its own and every other intersection.
+        gap = np.linalg.norm(sc.lamps[:, None] - sc.intersections[None], axis=-1)
+        assert gap.min() > robot.LIGHT_RANGE + robot.RADIUS
+        # Geodesic distance: 0 at the target, the corridor route's length at the start (the route
+        # is 0.6 + 0.72 + 0.6 + 0.36 m between centres; the raster shortcut corners slightly).
+        assert S.geodesic(sc, sc.target[None])[0] == pytest.approx(0.0, abs=0.02)
+        assert 1.95 < sc.path_length < 2.28
+        assert sc.path_length < sc.max_distance
+    # A wrong first turn leads away from the target: 20 cm into the wrong branch is farther
+    # than the junction itself.
+    lll = FAMILY[0]
+    assert S.geodesic(lll, np.array([[0.2, 0.0]]))[0] > S.geodesic(lll, np.array([[0.0, 0.0]]))[0] + 0.15
+
+
+def test_scenario_files_round_trip_and_bad_files_are_refused(tmp_path):
+    sc = FAMILY[2]
+    S.save(tmp_path / "s.json", sc)
+    back = S.load(tmp_path / "s.json")
+    assert back.same_walls(sc) and back.name == sc.name and back.turns == sc.turns
+    np.testing.assert_array_equal(back.lamps, sc.lamps)
+    np.testing.assert_array_equal(back.start, sc.start)
+    good = S.to_dict(sc)
+
+    def bad(message, **change):
+        d = json.loads(json.dumps(good))
+        for k, v in change.items():
+            d[k] = v
+        with pytest.raises(S.ScenarioError, match=message):
+            S.from_dict(d)
+
+    bad("unknown key 'lamp'", lamp=[])
+    bad("start.pos: the robot .* inside or against walls", start={"pos": [0.0, 0.055], "heading": 90.0})
+    bad("target .* outside the arena bounds", target=[5.0, 0.0])
+    bad("intersections\\[0\\].turn: expected 'left' or 'right'", intersections=[{"pos": [0, 0], "turn": "up"}])
+    bad("walls: at least one wall", walls=[])
+    bad("walls\\[0\\]: has 3 entries", walls=[[0, 0, 1]])
+    bad("target: not reachable", target=[1.15, 0.0])  # outside the maze's corridors
+    (tmp_path / "nan.json").write_text(json.dumps(good).replace('"wall_thickness": 0.01', '"wall_thickness": NaN'))
+    with pytest.raises(S.ScenarioError, match="NaN is not allowed"):
+        S.load(tmp_path / "nan.json")
+    (tmp_path / "dup.json").write_text('{"format": 1, "format": 2}')
+    with pytest.raises(S.ScenarioError, match="duplicate key"):
+        S.load(tmp_path / "dup.json")
+    with pytest.raises(ValueError, match="unknown scenario 'XYZ'"):
+        S.family(["XYZ"])
+
+
+# --- sensors -------------------------------------------------------------------------------
+
+def test_planar_ray_caster_equals_mj_ray():
+    sc = FAMILY[0]
+    m = mjcf.model(sc)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(0)
+    p = rng.uniform(sc.bounds[:2], sc.bounds[2:], (400, 2))
+    th = rng.uniform(-np.pi, np.pi, 400)
+    v = np.stack([np.cos(th), np.sin(th)], 1)
+    t = robot.cast(p, v, robot.wall_boxes(sc.walls, sc.wall_thickness))
+    ref = np.array([mujoco.mj_ray(m, d, np.array([*pi, 0.02]), np.array([*vi, 0.0]), None, 1, 1, np.zeros(1, np.int32))
+                    for pi, vi in zip(p, v)])
+    ref = np.where(ref < 0, np.inf, ref)
+    assert np.isfinite(ref).sum() > 300
+    np.testing.assert_allclose(t, ref, rtol=0, atol=1e-9)
+
+
+def test_sensor_curves_match_the_documented_model():
+    # Proximity: a C rangefinder facing a wall at known distances, through the documented curve.
+    sc = FAMILY[0]
+    m = mjcf.model(sc)
+    d = mujoco.MjData(m)
+    front = 0.055  # face of the wall ahead of J1 (0.06 minus half the thickness)
+    for gap in (0.0005, 0.01, 0.025, 0.049, 0.07):
+        d.qpos[:] = [0.0, front - 0.0245 - gap, math.pi / 2]  # S2/S3 sit 24.5 mm ahead of the centre
+        mujoco.mj_forward(m, d)
+        p = robot.proximity(d.sensordata.copy())
+        want = max(0.0, 1 - gap / 0.05) ** 2
+        assert p[2] == pytest.approx(want, abs=1e-9) and p[3] == pytest.approx(want, abs=1e-9)
+    # Light: one lamp in front of a sensor at known distances and angles.
+    xy, ax = np.zeros((1, 2)), np.array([[1.0, 0.0]])
+    on, vis = np.array([True]), np.array([True])
+    for dist, deg, want in ((0.1, 0, 0.6), (0.05, 30, math.cos(math.radians(45)) * 0.8), (0.1, 59, None),
+                            (0.1, 61, 0.0), (0.26, 0, 0.0), (0.01, 0, 0.96)):
+        lamp = np.array([[dist * math.cos(math.radians(deg)), dist * math.sin(math.radians(deg))]])
+        got = robot.light(xy, ax, lamp, on, vis)[0]
+        want = math.cos(1.5 * math.radians(deg)) * (1 - dist / 0.25) if want is None else want
+        assert got == pytest.approx(want, abs=1e-9)
+    assert robot.light(xy, ax, np.array([[0.1, 0.0]]), on, np.array([False]))[0] == 0.0  # hidden
+    assert robot.light(xy, ax, np.array([[0.1, 0.0]]), np.array([False]), vis)[0] == 0.0  # off
+    two = robot.light(xy, ax, np.array([[0.01, 0.0], [0.02, 0.0]]), np.array([True, True]), np.array([True, True]))
+    assert two[0] == 1.0  # clipped
+
+
+# --- MJX against native MuJoCo --------------------------------------------------------------
+
+def test_mjx_matches_native_mujoco_on_the_same_controls():
+    fit, bumped, tr = run("replay")
+    env = native.NativeRobots(FAMILY)
+    x = env.reset()
+    poses, alive, inputs = [], [], []
+    for t in range(T_REPLAY):
+        poses.append(env.pose), alive.append(env.alive.copy()), inputs.append(x)
+        x = env.step(REPLAY[:, t])
+    poses, alive, inputs = (np.stack(a, 1) for a in (poses, alive, inputs))
+    T = T_REPLAY
+    # Positions agree to 0.05 mm and headings to 1e-4 rad over 300 steps (float32 vs float64),
+    # bumps happen at the same step, and the controller would see the same inputs.
+    np.testing.assert_allclose(tr["pose"][:, :T, :2], poses[..., :2], atol=5e-5)
+    np.testing.assert_allclose(tr["pose"][:, :T, 2], poses[..., 2], atol=1e-4)
+    first = lambda a: [int(np.argmin(r)) if not r.all() else None for r in a]  # noqa: E731
+    assert first(tr["alive"][:, :T]) == first(alive)
+    assert all(b is not None for b in first(alive))  # the sequence does drive into a wall
+    np.testing.assert_allclose(tr["inputs"][:, :T], inputs, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(fit) * 500 / T, env.fitness, rtol=1e-4, atol=1e-6)
+
+
+def test_contact_layout_is_what_the_bump_test_reads():
+    # contact_distances reads a private MJX attribute: fail loudly if 3.17's layout changes.
+    from mujoco import mjx
+
+    forward = jax.jit(lambda q: sim.contact_distances(mjx.forward(WORLD8.mx, mjx.make_data(WORLD8.mx).replace(qpos=q))))
+    dist = np.asarray(forward(jnp.array([0.0, 0.055 - 0.0275 + 0.002, math.pi / 2])))  # 2 mm into the wall ahead
+    assert dist.shape == (mjcf.MAX_PAIRS,)
+    assert dist.min() == pytest.approx(-0.002, abs=1e-4)
+    assert (np.asarray(forward(WORLD8.start[0])) > 0).all()
+    assert all(mjcf.broadphase_misses(sc, n=20_000) == 0 for sc in FAMILY[:1])
+    assert mjcf.broadphase_misses(FAMILY[0], k=2, n=20_000) > 0  # the check can fail
+
+
+# --- the task is real ----------------------------------------------------------------------
+
+def test_braitenberg_drives_500_steps_without_a_bump():
+    fit, bumped, tr = run("braitenberg")
+    assert not bumped.any()
+    travelled = np.linalg.norm(np.diff(tr["pose"][..., :2], axis=1), axis=-1).sum(1)
+    assert (travelled > 1.0).all()  # it moves, it does not just spin
+    assert (fit > 0.1).all()
+
+
+def test_memory_is_needed_to_turn_correctly():
+    correct = {}
+    for mode in ("light_memory", "memoryless"):
+        _, _, tr = run(mode)
+        correct[mode] = [S.turns_taken(sc, tr["pose"][e, :, :2]) == list(sc.turns) for e, sc in enumerate(FAMILY)]
+    assert all(correct["light_memory"])  # all three turns right, in all eight scenarios
+    # Without memory the lamp is forgotten before the intersection: it always turns right, so
+    # it succeeds only where every turn is a right one.
+    assert correct["memoryless"] == [sc.name == "RRR" for sc in FAMILY]
+
+
+# --- RFV controllers in the loop -----------------------------------------------------------
+
+SPEC = sim.make_spec(capacity=16)
+CFG80 = sim.TaskConfig(steps=80)
+WORLD2 = sim.make_world(S.family(["LRL", "RRR"]))
+
+
+def _controllers():
+    rng = np.random.default_rng(3)
+    K, n = SPEC.capacity, SPEC.n_rule_inputs
+    sites = rng.uniform(0, 1, (2, K, n))
+    sites[:, :7] = np.vstack([np.zeros(n), np.eye(n)])  # a full-dimensional hull from the start
+    coeffs = rng.normal(0, 0.3, (2, K, 3, n + 1))
+    coeffs[:, :, :2, 0] += 0.8  # mostly forward
+    active = np.arange(K)[None] < np.array([[12], [16]])
+    return C.Controller(jnp.asarray(sites, jnp.float32), jnp.asarray(coeffs, jnp.float32), jnp.asarray(active),
+                        jnp.zeros((2, K), bool))
+
+
+_membership = jax.jit(delaunay.membership)
+
+
+def test_population_evaluation_matches_a_python_loop_over_native_mujoco():
+    pop = _controllers()
+    ev = sim.evaluate_jit(WORLD2, SPEC, pop, CFG80, record=True)
+    tr = jax.tree.map(np.asarray, ev.trajectory)
+    assert ev.fitness.shape == (2,) and ev.per_scenario.shape == (2, 2)
+    assert tr["pose"].shape == (2, 2, 80, 3) and tr["h"].shape == (2, 2, 80, 1) and tr["inputs"].shape == (2, 2, 80, 5)
+    np.testing.assert_allclose(ev.fitness, ev.per_scenario.mean(1))
+    # Reference: native MuJoCo, and each step's memberships solved cold for all K rules.
+    scs = S.family(["LRL", "RRR"])
+    for p in range(2):
+        env = native.NativeRobots(scs)
+        x = env.reset()
+        h = np.zeros((2, 1))
+        sites, coeffs, active = (np.asarray(a[p]) for a in (pop.sites, pop.coeffs, pop.active))
+        for t in range(CFG80.steps):
+            I = np.clip(np.concatenate([x, h], 1), 0, 1)
+            mu = np.asarray(_membership(sites, active, jnp.asarray(I, jnp.float32)))
+            O = np.einsum("bk,bko->bo", mu, coeffs[None, :, :, 0] + np.einsum("koj,bj->bko", coeffs[:, :, 1:], I))
+            np.testing.assert_allclose(tr["h"][p, :, t], O[:, 2:], atol=2e-3)
+            np.testing.assert_allclose(tr["pose"][p, :, t, :2], env.pose[:, :2], atol=1e-3)  # before the step
+            x, h = env.step(O[:, :2]), O[:, 2:]
+        np.testing.assert_allclose(ev.per_scenario[p], env.fitness, rtol=2e-3, atol=1e-4)
+
+
+def test_noise_needs_a_key_and_is_reproducible():
+    noisy = sim.TaskConfig(steps=80, sensor_noise=0.05, motor_noise=0.1)
+    pop = _controllers()
+    with pytest.raises(ValueError, match="explicit key"):
+        sim.evaluate(WORLD2, SPEC, pop, noisy)
+    with pytest.raises(ValueError, match="noise-free"):
+        sim.fitness_fn(WORLD2, SPEC, noisy)
+    f = jax.jit(lambda key: sim.run_policy(WORLD2, policies.braitenberg, policies.MEMORY0, noisy, key)[0])
+    a, b, c = f(jax.random.key(1)), f(jax.random.key(1)), f(jax.random.key(2))
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+    moved = dataclasses.replace(FAMILY[0], walls=FAMILY[0].walls + np.array([0.001, 0, 0.001, 0]))
+    with pytest.raises(ValueError, match="share walls"):
+        sim.make_world([FAMILY[0], moved])
+
+
+def test_top_down_plot_and_internal_unit_plot(tmp_path):
+    from rfvjax.tasks.khepera import plot
+
+    _, _, tr = run("light_memory")
+    sc = FAMILY[5]
+    fig = plot.plot_scenario(sc, [tr["pose"][5]], labels=["light_memory"], alive=[tr["alive"][5]])
+    fig.savefig(tmp_path / "top.png")
+    ax = fig.axes[0]
+    assert len(ax.patches) >= len(sc.walls) and any(len(line.get_xdata()) == 500 for line in ax.lines)
+    fig2 = plot.plot_internal(tr["memory"][5, :, 0], lamp_seen=tr["inputs"][5, :, 4] > 0, intersections=[100, 200])
+    fig2.savefig(tmp_path / "h.png")
+    assert (tmp_path / "top.png").stat().st_size > 10_000 and (tmp_path / "h.png").stat().st_size > 5_000
