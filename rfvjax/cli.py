@@ -1,4 +1,4 @@
-"""Command line: ``rfvjax demo`` and ``rfvjax plant`` (more experiments join as they land)."""
+"""Command line: ``rfvjax demo``, ``rfvjax plant`` and ``rfvjax scenarios`` (more experiments join as they land)."""
 
 from __future__ import annotations
 
@@ -70,6 +70,43 @@ def _demo(args) -> int:
     return 0
 
 
+def _scenarios(args) -> int:
+    import jax
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import numpy as np
+
+    from rfvjax.experiments.plant import _savefig
+    from rfvjax.tasks.khepera import plot, policies, scenario, sim
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        scs = [scenario.load(f) for f in args.files] if args.files else scenario.family()
+        world = sim.make_world(scs)
+    except (scenario.ScenarioError, ValueError, OSError) as e:
+        print(f"rfvjax scenarios: {e}", file=sys.stderr)
+        return 1
+    print(f"{len(scs)} scenario(s); running the hand-written '{args.policy}' controller for {args.steps} steps; "
+          f"results go to {out.resolve()}")
+    config = sim.TaskConfig(steps=args.steps)
+    fit, bumped, tr = jax.tree.map(np.asarray, sim.run_policy_jit(world, getattr(policies, args.policy),
+                                                                  policies.MEMORY0, config))
+    print("| scenario | fitness | bumped | turns taken | expected |\n|---|---|---|---|---|")
+    for e, sc in enumerate(scs):
+        name = sc.name or f"scenario{e}"
+        if not args.files:
+            scenario.save(out / f"{name}.json", sc)
+        turns = scenario.turns_taken(sc, tr["pose"][e, :, :2])
+        print(f"| {name} | {fit[e]:.3f} | {'yes' if bumped[e] else 'no'} | {', '.join(str(t) for t in turns)} | "
+              f"{', '.join(sc.turns)} |")
+        _savefig(plot.plot_scenario(sc, [tr["pose"][e]], labels=[args.policy], alive=[tr["alive"][e]]),
+                 out / f"{name}.png")
+    print(f"wrote {'the scenario files and ' if not args.files else ''}one top-down PNG per scenario to {out}")
+    return 0
+
+
 def _use_all_cores() -> None:
     """One XLA host device per core, so batched runs are sharded over the cores (XLA:CPU runs
     one program mostly on one core). XLA reads the flag when jax first creates its backend, so
@@ -131,7 +168,16 @@ def main(argv=None) -> int:
     ft.add_argument("--ft-steps", type=_positive("--ft-steps"), default=20, help="Adam steps (default 20)")
     ft.add_argument("--ft-top", type=_positive("--ft-top"), default=5, help="individuals per run (default 5)")
     ft.add_argument("--ft-lr", type=_positive("--ft-lr", float), default=0.01, help="learning rate (default 0.01)")
+    sc = sub.add_parser("scenarios", help="write the Khepera scenario family and plot a hand-written controller in it",
+                        description="Writes the eight Khepera scenarios as JSON files (or loads yours) and a "
+                                    "top-down PNG of each, with the trajectory of a hand-written controller.")
+    sc.add_argument("files", nargs="*", help="scenario files to check and plot (default: the generated family)")
+    sc.add_argument("--out", default="results/scenarios", help="output folder (default: results/scenarios)")
+    sc.add_argument("--policy", default="light_memory", choices=["light_memory", "memoryless", "braitenberg"])
+    sc.add_argument("--steps", type=_positive("--steps"), default=500, help="control steps (default 500)")
     args = ap.parse_args(argv)
+    if args.command == "scenarios":
+        return _scenarios(args)
     if args.command == "plant":
         if args.pop_size < 2:
             ap.error("--pop-size must be >= 2")

@@ -321,3 +321,18 @@ def test_top_down_plot_and_internal_unit_plot(tmp_path):
     fig2 = plot.plot_internal(tr["memory"][5, :, 0], lamp_seen=tr["inputs"][5, :, 4] > 0, intersections=[100, 200])
     fig2.savefig(tmp_path / "h.png")
     assert (tmp_path / "top.png").stat().st_size > 10_000 and (tmp_path / "h.png").stat().st_size > 5_000
+
+
+def test_scenarios_command_writes_files_and_refuses_bad_ones(tmp_path, capsys):
+    from rfvjax import cli
+
+    assert cli.main(["scenarios", "--out", str(tmp_path), "--policy", "light_memory"]) == 0
+    out = capsys.readouterr().out
+    assert "| LRL |" in out and "left, right, left | left, right, left |" in out
+    assert (tmp_path / "RRL.png").stat().st_size > 10_000
+    assert S.load(tmp_path / "RRL.json").turns == ("right", "right", "left")
+    bad = json.loads((tmp_path / "RRL.json").read_text())
+    bad["start"]["pos"] = [0.0, 0.06]
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    assert cli.main(["scenarios", str(tmp_path / "bad.json"), "--out", str(tmp_path / "b")]) == 1
+    assert "inside or against walls" in capsys.readouterr().err
