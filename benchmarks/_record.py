@@ -17,6 +17,19 @@ def table(header, rows) -> str:
     return "\n".join(lines)
 
 
+def median_time(fn, repeats: int) -> float:
+    """Median wall time of ``fn()`` over ``repeats`` calls, seconds."""
+    import statistics
+    import time
+
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(statistics.median(ts))
+
+
 def machine() -> str:
     import jax
     import mujoco

@@ -31,18 +31,9 @@ import numpy as np  # noqa: E402
 from scipy.spatial import Delaunay  # noqa: E402
 
 try:
-    from benchmarks._record import record, table
+    from benchmarks._record import median_time, record, table
 except ImportError:  # run as a script from benchmarks/
-    from _record import record, table
-
-
-def _median_time(fn, repeats):
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    from _record import median_time, record, table
 
 
 class ScipyRFV:
@@ -134,23 +125,23 @@ def run(P=50, steps=500, repeats=3, native_repeats=1):
         t0 = time.perf_counter()
         jax.block_until_ready(f(*args))
         compile_s = time.perf_counter() - t0
-        t = _median_time(lambda: jax.block_until_ready(f(*args)), repeats)
+        t = median_time(lambda: jax.block_until_ready(f(*args)), repeats)
         return [label, robots, f"{compile_s:.1f}", f"{t:.2f}", f"{robots * steps / t:,.0f}"], robots * steps / t
 
     # Native baselines first (no JAX threads busy).
     pop_np = jax.tree.map(np.asarray, pop)
     base = None
     for nthread in (1, 2):
-        t = _median_time(lambda: native_loop(scs, pop_np, steps, nthread), native_repeats)
+        t = median_time(lambda: native_loop(scs, pop_np, steps, nthread), native_repeats)
         rate = n / t
         base = base or rate
         rows.append([f"native MuJoCo C ({nthread} thread{'s' * (nthread > 1)}) + NumPy/SciPy RFV", P * E, "-",
                      f"{t:.2f}", f"{rate:,.0f}"])
-    t = _median_time(lambda: native_loop(scs, pop_np, steps, 1, with_controller=False), native_repeats)
+    t = median_time(lambda: native_loop(scs, pop_np, steps, 1, with_controller=False), native_repeats)
     rows.append(["  native MuJoCo C (1 thread), physics + NumPy sensors, no controller", P * E, "-", f"{t:.2f}",
                  f"{n / t:,.0f}"])
     for nthread in (1, 2):
-        t = _median_time(lambda: native_physics(scs, P, steps, nthread), native_repeats)
+        t = median_time(lambda: native_physics(scs, P, steps, nthread), native_repeats)
         rows.append([f"  native MuJoCo C ({nthread} thread{'s' * (nthread > 1)}), mj_step alone", P * E, "-",
                      f"{t:.2f}", f"{n / t:,.0f}"])
 

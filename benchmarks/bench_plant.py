@@ -27,9 +27,9 @@ import numpy as np  # noqa: E402
 from scipy.spatial import Delaunay  # noqa: E402
 
 try:
-    from benchmarks._record import record, table
+    from benchmarks._record import median_time, record, table
 except ImportError:  # run as a script from benchmarks/
-    from _record import record, table
+    from _record import median_time, record, table
 
 BOUNDS = (-2.5, 2.5)
 
@@ -75,15 +75,6 @@ def population(rng, P, K=40):
     return sites, coeffs, active
 
 
-def _median_time(fn, repeats):
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
-
-
 def run(repeats=5, baseline_controllers=50):
     import jax
     import jax.numpy as jnp
@@ -98,7 +89,7 @@ def run(repeats=5, baseline_controllers=50):
 
     # NumPy/SciPy baseline, one controller at a time.
     s, c, a = population(rng, baseline_controllers)
-    t = _median_time(lambda: [python_closed_loop(s[i], c[i], a[i], yr) for i in range(len(s))], max(1, repeats // 2))
+    t = median_time(lambda: [python_closed_loop(s[i], c[i], a[i], yr) for i in range(len(s))], max(1, repeats // 2))
     base = len(s) * plant.T / t
     rows.append(["NumPy/SciPy loop (1 core)", len(s), "-", f"{base:,.0f}", "1.00x"])
 
@@ -121,7 +112,7 @@ def run(repeats=5, baseline_controllers=50):
         t0 = time.perf_counter()
         jax.block_until_ready(f(pop))
         compile_s = time.perf_counter() - t0
-        t = _median_time(lambda: jax.block_until_ready(f(pop)), repeats)
+        t = median_time(lambda: jax.block_until_ready(f(pop)), repeats)
         rate = P * plant.T / t
         rows.append([label, P, f"{compile_s:.1f}", f"{rate:,.0f}", f"{rate / base:.2f}x"])
     return rows

@@ -51,32 +51,9 @@ def _dispatch(x, mem):
 @jax.jit
 def _run_all(world, mode):
     E = world.start.shape[0]
-    mem0 = jnp.zeros((5,), jnp.float32).at[2].set(mode)
-    # run_policy broadcasts one initial memory; the scenario index is filled in per robot.
-    fit, bumped, tr = _run_scenarios(world, mem0, E)
-    return fit, bumped, tr
-
-
-def _run_scenarios(world, mem0, E):
-    env0 = jax.vmap(lambda s, k: sim._init_env(world, CFG500, s, k))(jnp.arange(E, dtype=jnp.int32),
-                                                                    jax.random.split(jax.random.key(0), E))
-    observe, advance = sim._loop(world, CFG500, True)
-    mem0 = jnp.broadcast_to(mem0, (E, 5)).at[:, 4].set(jnp.arange(E, dtype=jnp.float32))
-
-    def one(env, mem):
-        x = observe(env)
-        y, mem = _dispatch(x, mem)
-        env, rec = advance(env, y)
-        return env, mem, rec + (x, mem)
-
-    def body(carry, _):
-        env, mem = carry
-        env, mem, rec = jax.vmap(one)(env, mem)
-        return (env, mem), rec
-
-    (envT, _), recs = jax.lax.scan(body, (env0, mem0), None, length=CFG500.steps)
-    pose, motors, alive, dist, inputs, mem = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs)
-    return envT.acc / CFG500.steps, ~envT.alive, {"pose": pose, "alive": alive, "inputs": inputs, "memory": mem}
+    mem0 = jnp.zeros((E, 5), jnp.float32).at[:, 2].set(mode).at[:, 4].set(jnp.arange(E, dtype=jnp.float32))
+    fit, bumped, tr = sim.run_policy(world, _dispatch, mem0, CFG500, memory_per_scenario=True)
+    return fit, bumped, {k: tr[k] for k in ("pose", "alive", "inputs", "memory")}
 
 
 _RUNS = {}
@@ -336,3 +313,19 @@ def test_scenarios_command_writes_files_and_refuses_bad_ones(tmp_path, capsys):
     (tmp_path / "bad.json").write_text(json.dumps(bad))
     assert cli.main(["scenarios", str(tmp_path / "bad.json"), "--out", str(tmp_path / "b")]) == 1
     assert "inside or against walls" in capsys.readouterr().err
+
+
+def test_benchmark_baseline_controller_and_native_loop():
+    from benchmarks import bench_khepera as bk
+
+    pop = jax.tree.map(np.asarray, _controllers())
+    sites, coeffs, active = pop.sites[1], pop.coeffs[1], pop.active[1]
+    ctrl = bk.ScipyRFV(sites, coeffs, active)
+    rng = np.random.default_rng(5)
+    w = rng.dirichlet(np.ones(active.sum()) * 0.5, 2)
+    I = (w @ sites[active]).astype(np.float32)  # inside the hull: scipy and rfvjax must agree
+    mu = np.asarray(_membership(sites, active, jnp.asarray(I)))
+    want = np.einsum("bk,bko->bo", mu, coeffs[None, :, :, 0] + np.einsum("koj,bj->bko", coeffs[:, :, 1:], I))
+    np.testing.assert_allclose(ctrl(I.astype(np.float64)), want, atol=1e-4)
+    fit = bk.native_loop(S.family(["LRL"]), pop, steps=5, nthread=1)
+    assert fit.shape == (2,) and np.isfinite(fit).all()

@@ -289,9 +289,12 @@ def fitness_fn(world: World, spec: ControllerSpec, config: TaskConfig = TaskConf
     return fitness
 
 
-def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(), key=None):
+def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(), key=None, *,
+               memory_per_scenario: bool = False):
     """Runs a hand-written ``policy(inputs (5,), memory) -> (motors (2,), memory)`` on every
-    scenario (jittable with ``policy`` and ``config`` static).
+    scenario (jittable with ``policy``, ``config`` and ``memory_per_scenario`` static).
+
+    ``memory0`` is shared by all scenarios, or with ``memory_per_scenario`` has a leading E axis.
 
     Returns (fitness (E,), bumped (E,), trajectory dict of (E, T, ...) arrays: ``pose``,
     ``motors``, ``alive``, ``d``, ``inputs``, ``memory``).
@@ -299,7 +302,8 @@ def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(),
     E = world.start.shape[0]
     env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(jnp.arange(E, dtype=jnp.int32), _keys(key, E))
     observe, advance = _loop(world, config, True)
-    mem0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (E,) + jnp.shape(a)), memory0)
+    mem0 = memory0 if memory_per_scenario else jax.tree.map(lambda a: jnp.broadcast_to(a, (E,) + jnp.shape(a)),
+                                                            memory0)
 
     def one(env, mem):
         x = observe(env)
@@ -321,4 +325,4 @@ def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(),
 # Shared compiled entry points: tests, benchmarks and notebooks that call these with the same
 # shapes reuse one compilation.
 evaluate_jit = jax.jit(evaluate, static_argnames=("spec", "config", "record"))
-run_policy_jit = jax.jit(run_policy, static_argnames=("policy", "config"))
+run_policy_jit = jax.jit(run_policy, static_argnames=("policy", "config", "memory_per_scenario"))
