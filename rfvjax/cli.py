@@ -1,4 +1,4 @@
-"""Command line: ``rfvjax demo``, ``rfvjax plant`` and ``rfvjax scenarios`` (more experiments join as they land)."""
+"""Command line: ``rfvjax demo``, ``rfvjax plant``, ``rfvjax scenarios`` and ``rfvjax khepera``."""
 
 from __future__ import annotations
 
@@ -107,6 +107,21 @@ def _scenarios(args) -> int:
     return 0
 
 
+def _khepera(args) -> int:
+    from rfvjax.experiments import khepera
+
+    runs = args.runs or (khepera.FULL if args.full else khepera.REDUCED)["runs"]
+    generations = args.generations or (khepera.FULL if args.full else khepera.REDUCED)["generations"]
+    try:
+        khepera.run(args.out, runs=runs, generations=generations, seed=args.seed, pop_size=args.pop_size,
+                    chunk=args.chunk, apriori=args.apriori, conditions=args.conditions, steps=args.steps,
+                    eval_steps=args.eval_steps, resume=args.resume, progress=not args.no_progress)
+    except (ValueError, OSError) as e:  # a bad rule file or checkpoint: say so, no traceback
+        print(f"rfvjax khepera: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _use_all_cores() -> None:
     """One XLA host device per core, so batched runs are sharded over the cores (XLA:CPU runs
     one program mostly on one core). XLA reads the flag when jax first creates its backend, so
@@ -175,7 +190,34 @@ def main(argv=None) -> int:
     sc.add_argument("--out", default="results/scenarios", help="output folder (default: results/scenarios)")
     sc.add_argument("--policy", default="light_memory", choices=["light_memory", "memoryless", "braitenberg"])
     sc.add_argument("--steps", type=_positive("--steps"), default=500, help="control steps (default 500)")
+    kh = sub.add_parser("khepera", help="the paper's evolutionary-robotics experiment (Table 2)",
+                        description="Evolves RFV controllers for the Khepera light-signal task of the paper's "
+                                    "section 5.2, without and with the a-priori rules of its Table 3. By default a "
+                                    "reduced protocol (2 runs x 25 generations, a few minutes); --full runs the "
+                                    "paper's 10 runs x 200 generations.")
+    kh.add_argument("--full", action="store_true", help="the paper's protocol: 10 runs x 200 generations")
+    kh.add_argument("--runs", type=_positive("--runs"), help="independent runs per condition (default 2; 10 with --full)")
+    kh.add_argument("--generations", type=_positive("--generations"), help="default 25; 200 with --full")
+    kh.add_argument("--pop-size", type=_positive("--pop-size"), default=50, help="default 50")
+    kh.add_argument("--seed", type=int, default=0)
+    kh.add_argument("--out", default="results/khepera", help="output folder (default: results/khepera)")
+    kh.add_argument("--apriori", metavar="RULEFILE", help="a-priori rules (default: the paper's Table 3, shipped)")
+    kh.add_argument("--conditions", nargs="+", choices=["plain", "apriori"], default=["plain", "apriori"],
+                    help="which conditions to run (default both)")
+    kh.add_argument("--steps", type=_positive("--steps"), default=500, help="control steps per scenario (default 500)")
+    kh.add_argument("--eval-steps", type=_positive("--eval-steps"), default=800,
+                    help="steps of the final evaluation on all eight scenarios (default 800)")
+    kh.add_argument("--chunk", type=_positive("--chunk"), default=5, help="generations per compiled call")
+    kh.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_*.npz")
+    kh.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    if args.command == "khepera":
+        if args.pop_size < 2:
+            ap.error("--pop-size must be >= 2")
+        if len(set(args.conditions)) != len(args.conditions):
+            ap.error("--conditions must not repeat a condition")
+        _use_all_cores()
+        return _khepera(args)
     if args.command == "scenarios":
         return _scenarios(args)
     if args.command == "plant":

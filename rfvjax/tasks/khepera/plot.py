@@ -93,7 +93,7 @@ def plot_internal(h, lamp_seen=None, intersections=(), ax=None, title: str | Non
     for k, s in enumerate(intersections):
         ax.axvline(s, color="0.4", ls="--", lw=1, label="intersection" if k == 0 else None)
     ax.plot(t, h, color="tab:purple", lw=1.5, label="internal unit y1")
-    ax.set_ylim(-0.05, 1.05)
+    ax.set_ylim(min(-0.05, float(h.min()) - 0.05), max(1.05, float(h.max()) + 0.05))
     ax.set_xlim(0, len(h))
     ax.set_xlabel(f"control step ({dt:g} s)")
     ax.set_ylabel("y1")

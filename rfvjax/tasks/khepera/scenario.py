@@ -46,7 +46,7 @@ import numpy as np
 from rfvjax._jsonio import DataFileError, array, atomic_write, number, object_, read_json
 
 __all__ = ["FORMAT", "VERSION", "ScenarioError", "Scenario", "from_dict", "to_dict", "load", "save",
-           "family", "TRAIN", "HELD_OUT", "CELL", "ROBOT_RADIUS", "turns_taken"]
+           "family", "TRAIN", "HELD_OUT", "CELL", "ROBOT_RADIUS", "passages", "turns_taken"]
 
 FORMAT = "rfvjax-khepera-scenario"
 VERSION = 1
@@ -398,33 +398,46 @@ def family(names=None) -> list[Scenario]:
 
 # --- turns ---------------------------------------------------------------------------------
 
-def turns_taken(sc: Scenario, xy: np.ndarray, radius: float = CELL) -> list:
-    """Which way the robot turned at each intersection, from its trajectory xy (T, 2).
+def passages(sc: Scenario, xy: np.ndarray, radius: float = CELL) -> list:
+    """When the robot passed each intersection, from its trajectory xy (T, 2).
 
     At intersection ``i`` the robot *arrives* at its first sample within ``radius`` (after it
-    left intersection ``i-1``) and *leaves* at the next sample farther than ``1.5 radius``. The
-    turn is the sign of the cross product of (junction - arrival) and (departure - junction).
+    left intersection ``i-1``) and *leaves* at the next sample farther than ``1.5 radius``.
 
-    Returns one entry per intersection: "left", "right", "straight" or None (not reached).
+    Returns one ``(arrive, leave)`` step pair per intersection, None from the first one not
+    passed on.
     """
     xy = np.asarray(xy, np.float64)
     out, t = [], 0
     for j in sc.intersections:
-        r = np.linalg.norm(xy[t:] - j, axis=1)
-        near = np.flatnonzero(r < radius)
-        if not len(near):
-            out.extend([None] * (len(sc.intersections) - len(out)))
+        near = np.flatnonzero(np.linalg.norm(xy[t:] - j, axis=1) < radius)
+        far = np.flatnonzero(np.linalg.norm(xy[t + near[0]:] - j, axis=1) > 1.5 * radius) if len(near) else []
+        if not len(far):
             break
         a = t + near[0]
-        far = np.flatnonzero(np.linalg.norm(xy[a:] - j, axis=1) > 1.5 * radius)
-        if not len(far):
-            out.extend([None] * (len(sc.intersections) - len(out)))
-            break
-        b = a + far[0]
-        u, v = j - xy[max(a - 1, 0)], xy[b] - j
-        u = j - xy[t] if np.linalg.norm(u) < 1e-9 else u
+        out.append((int(a), int(a + far[0])))
+        t = a + far[0]
+    return out + [None] * (len(sc.intersections) - len(out))
+
+
+def turns_taken(sc: Scenario, xy: np.ndarray, radius: float = CELL) -> list:
+    """Which way the robot turned at each intersection, from its trajectory xy (T, 2).
+
+    The turn is the sign of the cross product of (junction - position just before arriving)
+    and (position on leaving - junction), see :func:`passages`. Returns one entry per
+    intersection: "left", "right", "straight" or None (not reached).
+    """
+    xy = np.asarray(xy, np.float64)
+    out, prev = [], 0
+    for j, p in zip(sc.intersections, passages(sc, xy, radius)):
+        if p is None:
+            out.append(None)
+            continue
+        a, b = p
+        u, v = j - xy[max(a - 1, prev)], xy[b] - j
+        u = j - xy[prev] if np.linalg.norm(u) < 1e-9 else u
         c = u[0] * v[1] - u[1] * v[0]
         cos = abs(c) / max(np.linalg.norm(u) * np.linalg.norm(v), 1e-12)
         out.append("straight" if cos < 0.5 else ("left" if c > 0 else "right"))
-        t = b
+        prev = b
     return out

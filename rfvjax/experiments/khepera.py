@@ -1,0 +1,244 @@
+"""The evolutionary-robotics experiment (paper section 5.2, Table 2): protocol, results, figures.
+
+``run(...)`` evolves controllers for the Khepera light-signal task in two conditions, each with
+all its runs batched in one program sharded over the devices: ``plain`` (the RFV GA) and
+``apriori`` (the same, with the six frozen rules of the paper's Table 3, the internal unit as a
+"light seen" flag). Then it evaluates every run's best controller on all eight scenarios for
+``eval_steps`` steps and writes to ``out``:
+
+* ``summary.json``: settings, per-run best fitness, statistics (mean / best / variance), turn
+  accuracy on the held-out scenarios, the internal unit's correlation with "a lamp was seen
+  since the last intersection", timings, versions and the paper's table;
+* ``table.md``: the same next to the paper's Table 2;
+* ``best_<condition>.json``: the best controller of each condition as a rule file;
+* ``fitness_curves.png``: best-so-far fitness per generation (median and band over runs);
+* ``trajectory.png``: both conditions' best controllers on a held-out scenario (the paper's
+  Fig. 8 kind) and ``internal_unit.png``: their internal unit over time with the steps a lamp
+  was seen and the intersections marked (the paper's Fig. 9 kind);
+* ``checkpoint_<condition>.npz``: the GA state after every chunk (``resume=True`` continues).
+
+Files are written atomically: an interrupted run leaves the previous complete file or none.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rfvjax.experiments.plant import _atomic_write, _compile_clock, _savefig
+
+__all__ = ["run", "PAPER_TABLE2", "CONDITIONS", "lamp_flag", "semantics", "FULL", "REDUCED"]
+
+# The paper's Table 2: fitness over 10 runs of 200 generations (1 is best).
+PAPER_TABLE2 = {"RFV": {"mean": 0.7728, "best": 0.8723, "var": 0.0686},
+                "RFV + a-priori": {"mean": 0.8510, "best": 0.8835, "var": 0.0255}}
+CONDITIONS = {"plain": "RFV", "apriori": "RFV + a-priori"}
+FULL = {"runs": 10, "generations": 200}  # the paper's protocol
+REDUCED = {"runs": 2, "generations": 25}  # a few minutes on a laptop
+FIGURE_SCENARIO = "LRR"  # held out; left first, so the signal must be forgotten after the first turn
+NAMES = {"input_names": ["L", "C", "R", "B", "G"], "output_names": ["v1", "v2"], "internal_names": ["y1"]}
+LIGHT_SEEN = 0.0  # a lamp counts as seen when the mean light input is above this
+
+
+def lamp_flag(light, leaves) -> np.ndarray:
+    """1 from a step where a lamp is seen (``light > LIGHT_SEEN``) until the robot leaves the
+    next intersection, else 0: the meaning the paper gives its internal unit.
+
+    Args:
+      light: (T,) light input G. leaves: steps at which the robot left an intersection.
+    """
+    flag = np.zeros(len(light))
+    on, ends = False, sorted(int(t) for t in leaves)
+    for t, g in enumerate(light):
+        if ends and t >= ends[0]:
+            on = False
+            ends.pop(0)
+        on = on or g > LIGHT_SEEN
+        flag[t] = on
+    return flag
+
+
+def semantics(h, flag) -> float:
+    """Pearson correlation of the internal unit with the flag (NaN when either is constant)."""
+    h, flag = np.asarray(h, np.float64).ravel(), np.asarray(flag, np.float64).ravel()
+    if h.std() < 1e-9 or flag.std() < 1e-9:
+        return float("nan")
+    return float(np.corrcoef(h, flag)[0, 1])
+
+
+def _stats(x) -> dict:
+    x = np.asarray(x, np.float64)
+    return {"mean": float(x.mean()), "median": float(np.median(x)), "best": float(x.max()), "worst": float(x.min()),
+            "var": float(x.var()), "std": float(x.std())}
+
+
+def _analyse(scs, tr, held_out) -> dict:
+    """Turns and semantics of one controller from its recorded trajectories on ``scs``."""
+    from rfvjax.tasks.khepera.scenario import passages, turns_taken
+
+    per, hs, flags = {}, [], []
+    for e, sc in enumerate(scs):
+        xy = tr["pose"][e, :, :2]
+        turns = turns_taken(sc, xy)
+        leaves = [p[1] for p in passages(sc, xy) if p is not None]
+        flag = lamp_flag(tr["inputs"][e, :, 4], leaves)
+        per[sc.name] = {"turns": turns, "correct": [t == w for t, w in zip(turns, sc.turns)], "leaves": leaves}
+        if sc.name in held_out:
+            hs.append(tr["h"][e, :, 0])
+            flags.append(flag)
+    held = [c for n, v in per.items() if n in held_out for c in v["correct"]]
+    return {"scenarios": per, "held_out_turns_correct": float(np.mean(held)),
+            "all_turns_correct": float(np.mean([c for v in per.values() for c in v["correct"]])),
+            "semantics": semantics(np.concatenate(hs), np.concatenate(flags))}
+
+
+def _table(res: dict, runs: int, generations: int) -> str:
+    lines = ["| condition | runs x generations | mean fitness | best | variance | held-out turns right (best ctrl) "
+             "| held-out turns right (all runs) | corr(y1, lamp seen) (best ctrl) |", "|---|---|---|---|---|---|---|---|"]
+    for name, v in PAPER_TABLE2.items():
+        lines.append(f"| {name} (paper) | 10 x 200 | {v['mean']:.4f} | {v['best']:.4f} | {v['var']:.4f} | | | |")
+    for cond, r in res.items():
+        s = r["fitness"]
+        lines.append(f"| **rfvjax {CONDITIONS[cond]}** | {runs} x {generations} | {s['mean']:.4f} | {s['best']:.4f} | "
+                     f"{s['var']:.4f} | {r['best_controller']['held_out_turns_correct']:.0%} | "
+                     f"{r['held_out_turns_correct_mean']:.0%} | {r['best_controller']['semantics']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int = REDUCED["generations"],
+        seed: int = 0, pop_size: int = 50, chunk: int = 5, apriori=None, conditions=("plain", "apriori"),
+        steps: int = 500, eval_steps: int = 800, resume: bool = False, progress: bool = True) -> dict:
+    """Runs the protocol for each condition and writes the results folder; returns the summary.
+
+    Args:
+      apriori: rule file of the a-priori rules (default: the paper's Table 3, shipped).
+      conditions: any of "plain", "apriori", in order.
+      steps: control steps per training scenario (the paper's s = 500).
+      eval_steps: steps of the final evaluation on all eight scenarios (the paper's 800).
+    """
+    if runs < 1 or generations < 1 or pop_size < 2 or chunk < 1 or steps < 1 or eval_steps < 1:
+        raise ValueError("runs, generations, chunk, steps and eval_steps must be >= 1 and pop_size >= 2")
+    conditions = tuple(conditions)
+    if not conditions or any(c not in CONDITIONS for c in conditions) or len(set(conditions)) != len(conditions):
+        raise ValueError(f"conditions must be distinct names among {list(CONDITIONS)}, got {list(conditions)}")
+    import jax
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rfvjax import rules
+    from rfvjax.controller import Controller
+    from rfvjax.evolution import GAConfig, evolve
+    from rfvjax.tasks.khepera import plot, scenario, sim
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    spec = sim.make_spec(capacity=32)
+    apriori_path = Path(apriori) if apriori is not None else rules.apriori_khepera_path()
+    apriori_ctrl = rules.load(apriori_path, spec=spec)[1] if "apriori" in conditions else None
+    train, everything = scenario.family(scenario.TRAIN), scenario.family()
+    world = sim.make_world(train)
+    fitness = sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps))  # one function object: one compilation
+    config = GAConfig(spec, pop_size=pop_size, maximize=True, init_rules=(spec.n_rule_inputs + 1, 16))
+    print(f"Khepera light-signal task: {', '.join(conditions)}; {runs} runs x {generations} generations, "
+          f"population {pop_size}, {len(train)} scenarios x {steps} steps, on {len(jax.devices())} "
+          f"{jax.devices()[0].platform} device(s); results go to {out.resolve()}")
+    compile_s = _compile_clock()
+    res, best, curves, walls = {}, {}, {}, {}
+    for k, cond in enumerate(conditions):
+        t0 = time.perf_counter()
+        if progress:
+            print(f"[{k + 1}/{len(conditions)}] {CONDITIONS[cond]}")
+        state, hist = evolve(jax.random.fold_in(jax.random.key(seed), k), fitness, config, generations=generations,
+                             runs=runs, chunk=chunk, apriori=apriori_ctrl if cond == "apriori" else None,
+                             checkpoint=out / f"checkpoint_{cond}.npz", resume=resume, progress=progress)
+        walls[cond] = time.perf_counter() - t0
+        fit = np.asarray(state.best_fitness, np.float64)
+        res[cond] = {"fitness": _stats(fit), "fitness_per_run": fit.tolist(),
+                     "fitness_generation0": _stats(np.asarray(hist["best"])[:, 0]), "wall_time_s": walls[cond],
+                     "rules_per_run": np.asarray(state.best.active).sum(1).tolist()}
+        best[cond] = state.best
+        curves[cond] = np.maximum.accumulate(np.asarray(hist["best"], np.float64), axis=1)
+
+    # Every run's best controller on all eight scenarios for eval_steps steps, in one batch.
+    pop = jax.tree.map(lambda *a: np.concatenate(a), *[best[c] for c in conditions])
+    pop = Controller(*(jax.numpy.asarray(a) for a in pop))
+    ev = sim.evaluate_jit(sim.make_world(everything), spec, pop, sim.TaskConfig(steps=eval_steps), record=True)
+    tr = jax.tree.map(np.asarray, ev.trajectory)
+    compile_s = compile_s()
+    for k, cond in enumerate(conditions):
+        rows = range(k * runs, (k + 1) * runs)
+        analyses = [_analyse(everything, {n: tr[n][i] for n in tr}, scenario.HELD_OUT) for i in rows]
+        i = int(np.argmax(res[cond]["fitness_per_run"]))
+        res[cond].update({
+            "best_run": i, "best_controller": analyses[i],
+            "held_out_turns_correct_mean": float(np.mean([a["held_out_turns_correct"] for a in analyses])),
+            "semantics_per_run": [a["semantics"] for a in analyses],
+            "fitness_all_scenarios_best": float(ev.per_scenario[k * runs + i].mean()),
+        })
+        ctrl = jax.tree.map(lambda a: a[i], best[cond])
+        rules.save(out / f"best_{cond}.json", spec, ctrl, names=NAMES,
+                   description=f"best of {runs} runs x {generations} generations ({CONDITIONS[cond]}); training "
+                               f"fitness {res[cond]['fitness']['best']:.4f}")
+
+    # Figures.
+    fig, ax = plt.subplots(figsize=(7, 4))
+    g = np.arange(1, generations + 1)
+    for cond in conditions:
+        c = curves[cond]
+        line, = ax.plot(g, np.median(c, axis=0), label=f"rfvjax {CONDITIONS[cond]} (median of {runs} runs)")
+        ax.fill_between(g, c.min(0), c.max(0), alpha=0.2, color=line.get_color())
+        ax.axhline(PAPER_TABLE2[CONDITIONS[cond]]["mean"], color=line.get_color(), ls=":", lw=1,
+                   label=f"paper {CONDITIONS[cond]} mean")
+    ax.set(xlabel="generation", ylabel="best fitness so far", ylim=(0, 1), title="Khepera light-signal task")
+    ax.legend(fontsize=8)
+    _savefig(fig, out / "fitness_curves.png")
+
+    e = [sc.name for sc in everything].index(FIGURE_SCENARIO)
+    sc = everything[e]
+    rows = [k * runs + res[c]["best_run"] for k, c in enumerate(conditions)]
+    fig = plot.plot_scenario(sc, [tr["pose"][r, e, :, :2] for r in rows], labels=[CONDITIONS[c] for c in conditions],
+                             alive=[tr["alive"][r, e] for r in rows],
+                             title=f"best controllers on held-out scenario {sc.name}, {eval_steps} steps")
+    _savefig(fig, out / "trajectory.png")
+    fig, axes = plt.subplots(len(conditions), 1, figsize=(8, 2.6 * len(conditions)), squeeze=False)
+    for ax, c, r in zip(axes[:, 0], conditions, rows):
+        leaves = res[c]["best_controller"]["scenarios"][sc.name]["leaves"]
+        plot.plot_internal(tr["h"][r, e, :, 0], lamp_seen=tr["inputs"][r, e, :, 4] > LIGHT_SEEN, intersections=leaves,
+                           ax=ax, title=f"{CONDITIONS[c]}: internal unit on {sc.name} (corr. with 'lamp seen' "
+                                        f"{res[c]['best_controller']['semantics']:.2f} over held-out scenarios)")
+    fig.tight_layout()
+    _savefig(fig, out / "internal_unit.png")
+
+    import importlib.metadata as md
+
+    summary = {
+        "protocol": {"runs": runs, "generations": generations, "pop_size": pop_size, "seed": seed,
+                     "p_crossover": 0.8, "p_mutation": 0.3, "p_add": 0.1, "p_delete": 0.1,
+                     "tournament_size": config.tournament_size, "elites": config.elites, "capacity": spec.capacity,
+                     "init_rules": list(config.init_rules), "train": list(scenario.TRAIN),
+                     "held_out": list(scenario.HELD_OUT), "steps": steps, "eval_steps": eval_steps,
+                     "apriori_rules": str(apriori_path) if "apriori" in conditions else None,
+                     "full_protocol": runs == FULL["runs"] and generations == FULL["generations"] and pop_size == 50},
+        "conditions": res,
+        "wall_time_s": sum(walls.values()),
+        "compile_time_s": compile_s,
+        "paper_table2": PAPER_TABLE2,
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                    "devices": [str(d) for d in jax.devices()]},
+        "versions": {p: md.version(p) for p in ("jax", "jaxlib", "numpy", "mujoco", "mujoco-mjx")},
+    }
+    _atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    table = _table(res, runs, generations)
+    _atomic_write(out / "table.md", table)
+    print(table)
+    print(f"wall time {summary['wall_time_s']:.0f} s (compiling {compile_s:.0f} s); wrote {out / 'summary.json'}, "
+          f"table.md, {', '.join(f'best_{c}.json' for c in conditions)}, fitness_curves.png, trajectory.png, "
+          f"internal_unit.png")
+    return summary
