@@ -216,7 +216,8 @@ def main(argv=None) -> int:
             ap.error("--pop-size must be >= 2")
         if len(set(args.conditions)) != len(args.conditions):
             ap.error("--conditions must not repeat a condition")
-        _use_all_cores()
+        # No forced host devices here: sharded over them, the robot evolution deadlocks XLA:CPU
+        # (see rfvjax/experiments/khepera.py); one device uses the cores by itself.
         return _khepera(args)
     if args.command == "scenarios":
         return _scenarios(args)

@@ -52,7 +52,7 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
     batch of R * P individuals. Vmapping the evaluation over runs instead would batch its
     gathers and while loops once more, which costs ~3x on XLA:CPU for closed-loop tasks. With
     ``devices > 1`` the runs axis is split over devices with ``shard_map``, each device
-    evaluating its own runs.
+    advancing its own runs through the whole chunk.
 
     Cached on its (hashable) arguments, so repeated ``evolve`` calls with the same fitness
     function and configuration compile nothing new.
@@ -63,7 +63,7 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
         flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), pop)
         return fitness_fn(flat).reshape(R, -1)
 
-    evaluate = _per_device(flat_fitness, devices) if runs else flat_fitness
+    evaluate = flat_fitness
 
     def one_gen(carry, _):
         state, params, key = carry
@@ -83,6 +83,11 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
         carry, metrics = jax.lax.scan(one_gen, carry, None, length=length)
         return carry, jax.tree.map(lambda m: jnp.moveaxis(m, 0, -1), metrics) if runs else metrics
 
+    if runs:
+        # Runs are independent, so each device advances its own block of runs through the whole
+        # chunk: no collective anywhere. Leaving ask/tell to the auto-partitioner (only the
+        # fitness under shard_map) deadlocked XLA:CPU on the Khepera task (10 runs, 2 devices).
+        chunk = _per_device(chunk, devices)
     return jax.jit(chunk)
 
 
