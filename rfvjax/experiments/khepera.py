@@ -160,7 +160,9 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         t0 = time.perf_counter()
         if progress:
             print(f"[{k + 1}/{len(conditions)}] {CONDITIONS[cond]}")
-        state, hist = evolve(jax.random.fold_in(jax.random.key(seed), k), fitness, config, generations=generations,
+        # Each condition has its own key, whichever conditions this call runs.
+        ckey = jax.random.fold_in(jax.random.key(seed), list(CONDITIONS).index(cond))
+        state, hist = evolve(ckey, fitness, config, generations=generations,
                              runs=runs, chunk=chunk, apriori=apriori_ctrl if cond == "apriori" else None,
                              checkpoint=out / f"checkpoint_{cond}.npz", resume=resume, progress=progress,
                              shard=False)
