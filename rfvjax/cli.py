@@ -216,8 +216,7 @@ def main(argv=None) -> int:
             ap.error("--pop-size must be >= 2")
         if len(set(args.conditions)) != len(args.conditions):
             ap.error("--conditions must not repeat a condition")
-        # No forced host devices here: sharded over them, the robot evolution deadlocks XLA:CPU
-        # (see rfvjax/experiments/khepera.py); one device uses the cores by itself.
+        _use_all_cores()
         return _khepera(args)
     if args.command == "scenarios":
         return _scenarios(args)

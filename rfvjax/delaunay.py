@@ -198,9 +198,31 @@ def _clean(ss: SiteSet, basis, D):
     return jnp.where(is_basic, 0.0, D)
 
 
+def _inv(B: jax.Array) -> jax.Array:
+    """Inverse of a small square matrix: Gauss-Jordan elimination with partial pivoting.
+
+    Not ``jnp.linalg.inv``: on XLA:CPU that is a LAPACK custom call, which splits a large
+    vmapped batch over the intra-op thread pool and blocks until it is done. A program sharded
+    over several host devices runs each device's part on that same pool, so two such calls can
+    wait on each other forever (seen with 1000 robots per device). Bases are (n+1) x (n+1),
+    so the loop is short and unrolled.
+    """
+    m = B.shape[-1]
+    M = jnp.concatenate([B, jnp.eye(m, dtype=B.dtype)], axis=-1)
+    rows = jnp.arange(m)
+    for k in range(m):
+        # Partial pivoting: the largest entry of column k at or below row k.
+        p = jnp.argmax(jnp.where(rows >= k, jnp.abs(M[:, k]), -1.0))
+        perm = jnp.where(rows == k, p, jnp.where(rows == p, k, rows))
+        M = M[perm]
+        M = M.at[k].set(M[k] / M[k, k])
+        M = M - jnp.where((rows != k)[:, None], M[:, k:k + 1] * M[k][None, :], 0.0)
+    return M[:, m:]
+
+
 def refactor(ss: SiteSet, basis: jax.Array, x: jax.Array) -> LPState:
     """Recomputes inverse, weights and reduced costs of ``basis`` from scratch (no drift)."""
-    Binv = jnp.linalg.inv(ss.A[:, basis])
+    Binv = _inv(ss.A[:, basis])
     D = ss.C - _mm(_mm(ss.C[:, basis], Binv), ss.A)
     return LPState(
         basis=basis.astype(jnp.int32),
@@ -497,7 +519,7 @@ class _Tableau(NamedTuple):
 def _virtual_inverse(ss: SiteSet):
     # The virtual vertices' columns of the tableau are Binv V, so Binv = (Binv V) V^-1.
     m = ss.A.shape[0]
-    return jnp.linalg.inv(ss.A[:, -m:])
+    return _inv(ss.A[:, -m:])
 
 
 def _tableau_start(ss: SiteSet, anchors: Anchors, x) -> tuple[_Tableau, LPState]:

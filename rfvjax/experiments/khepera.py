@@ -1,7 +1,7 @@
 """The evolutionary-robotics experiment (paper section 5.2, Table 2): protocol, results, figures.
 
 ``run(...)`` evolves controllers for the Khepera light-signal task in two conditions, each with
-all its runs batched in one program on one device: ``plain`` (the RFV GA) and
+all its runs batched in one program sharded over the devices: ``plain`` (the RFV GA) and
 ``apriori`` (the same, with the six frozen rules of the paper's Table 3, the internal unit as a
 "light seen" flag). Then it evaluates every run's best controller on all eight scenarios for
 ``eval_steps`` steps and writes to ``out``:
@@ -18,11 +18,6 @@ all its runs batched in one program on one device: ``plain`` (the RFV GA) and
 * ``checkpoint_<condition>.npz``: the GA state after every chunk (``resume=True`` continues).
 
 Files are written atomically: an interrupted run leaves the previous complete file or none.
-
-One device, not sharded: with the runs split over two forced XLA:CPU host devices, the
-evolution program (10 runs x 50 controllers x 4 scenarios) deadlocked in mujoco-mjx 3.17 /
-jax 0.10.2 at its first execution, every thread parked on a futex; small batches ran. One
-device uses about 1.5 cores by itself (XLA's intra-op parallelism).
 """
 
 from __future__ import annotations
@@ -164,8 +159,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         ckey = jax.random.fold_in(jax.random.key(seed), list(CONDITIONS).index(cond))
         state, hist = evolve(ckey, fitness, config, generations=generations,
                              runs=runs, chunk=chunk, apriori=apriori_ctrl if cond == "apriori" else None,
-                             checkpoint=out / f"checkpoint_{cond}.npz", resume=resume, progress=progress,
-                             shard=False)
+                             checkpoint=out / f"checkpoint_{cond}.npz", resume=resume, progress=progress)
         walls[cond] = time.perf_counter() - t0
         fit = np.asarray(state.best_fitness, np.float64)
         res[cond] = {"fitness": _stats(fit), "fitness_per_run": fit.tolist(),
