@@ -77,7 +77,7 @@ def _scenarios(args) -> int:
     matplotlib.use("Agg")
     import numpy as np
 
-    from rfvjax.experiments.plant import _savefig
+    from rfvjax.experiments._common import _savefig
     from rfvjax.tasks.khepera import plot, policies, scenario, sim
 
     out = Path(args.out)

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rfvjax.experiments.plant import _atomic_write, _compile_clock, _savefig
+from rfvjax.experiments._common import _atomic_write, _compile_clock, _savefig
 
 __all__ = ["run", "PAPER_TABLE2", "CONDITIONS", "lamp_flag", "semantics", "FULL", "REDUCED"]
 

@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rfvjax.experiments._common import _atomic_write, _compile_clock, _savefig
+
 __all__ = ["run", "HELD_OUT"]
 
 # A held-out excitation for generalisation: other periods and amplitudes than the paper's
@@ -33,21 +35,6 @@ __all__ = ["run", "HELD_OUT"]
 HELD_OUT = {"periods": (20.0, 50.0), "amplitudes": (0.3, 0.3)}
 
 NAMES = {"input_names": ["y_r(t+1)", "y_p(t)"], "output_names": ["u(t)"], "internal_names": ["h"]}
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def _savefig(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
 
 
 def _stats(x: np.ndarray) -> dict:
@@ -65,29 +52,6 @@ def _table(stats: dict, label: str, runs: int, generations: int) -> str:
     lines.append(f"| **{label}** | {runs} x {generations} | {stats['mean']:.4f} | {stats['median']:.4f} | "
                  f"{stats['best']:.4f} | {stats['worst']:.4f} | {stats['std']:.4f} |")
     return "\n".join(lines) + "\n"
-
-
-_COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
-                   "/jax/core/compile/backend_compile_duration")
-
-
-def _compile_clock():
-    """Starts summing jax's compile-time events; the returned function stops and gives the sum."""
-    import jax
-
-    total = [0.0]
-
-    def listen(name, secs, **_):
-        if name in _COMPILE_EVENTS:
-            total[0] += secs
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-
-    def stop():
-        jax.monitoring.unregister_event_duration_listener(listen)
-        return total[0]
-
-    return stop
 
 
 def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: int = 0, pop_size: int = 50,

@@ -38,7 +38,7 @@ import numpy as np
 
 from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
 from rfvjax.tasks.khepera import mjcf, robot
-from rfvjax.tasks.khepera.scenario import RASTER
+from rfvjax.tasks.khepera.scenario import _bilinear
 
 __all__ = ["TaskConfig", "World", "Env", "make_world", "make_spec", "contact_distances", "evaluate",
            "fitness_fn", "run_policy", "Evaluation", "evaluate_jit", "run_policy_jit"]
@@ -165,15 +165,7 @@ def contact_distances(d) -> jax.Array:
 
 
 def _geodesic(world: World, sid, xy):
-    origin, field = world.origin[sid], world.field[sid]
-    H, W = field.shape
-    u = (xy - origin) / RASTER
-    i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, jnp.array([W - 2, H - 2]))
-    f = jnp.clip(u - i0, 0.0, 1.0)
-    x0, y0 = i0[0], i0[1]
-    top = field[y0, x0] * (1 - f[0]) + field[y0, x0 + 1] * f[0]
-    bot = field[y0 + 1, x0] * (1 - f[0]) + field[y0 + 1, x0 + 1] * f[0]
-    return top * (1 - f[1]) + bot * f[1]
+    return _bilinear(world.origin[sid], world.field[sid], xy, jnp)
 
 
 def _sense(world: World, config: TaskConfig, d, sid, key):
