@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from rfvjax.tasks.khepera import mjcf, robot
-from rfvjax.tasks.khepera.scenario import Scenario, geodesic
+from rfvjax.tasks.khepera.scenario import Scenario, geodesic, stack_lamps
 
 __all__ = ["NativeRobots"]
 
@@ -46,11 +46,7 @@ class NativeRobots:
         name = lambda n: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, n)  # noqa: E731
         self._centre, self._sensors = name("centre"), [name(f"S{i}") for i in range(8)]
         self._boxes = robot.wall_boxes(first.walls, first.wall_thickness)
-        N = max(1, max(len(sc.lamps) for sc in self.scenarios))
-        self._lamps = np.zeros((len(self.scenarios), N, 2))
-        self._on = np.zeros((len(self.scenarios), N), bool)
-        for i, sc in enumerate(self.scenarios):
-            self._lamps[i, :len(sc.lamps)], self._on[i, :len(sc.lamps)] = sc.lamps, sc.lamp_on
+        self._lamps, self._on = stack_lamps(self.scenarios)
         self._dmax = np.array([sc.max_distance for sc in self.scenarios])
         # Robots grouped by scenario object, so that each distance field is sampled once a step.
         ids = {}

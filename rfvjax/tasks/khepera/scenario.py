@@ -46,7 +46,7 @@ import numpy as np
 from rfvjax._jsonio import DataFileError, array, atomic_write, number, object_, read_json
 
 __all__ = ["FORMAT", "VERSION", "ScenarioError", "Scenario", "from_dict", "to_dict", "load", "save",
-           "family", "TRAIN", "HELD_OUT", "CELL", "ROBOT_RADIUS", "passages", "turns_taken"]
+           "family", "TRAIN", "HELD_OUT", "CELL", "ROBOT_RADIUS", "passages", "turns_taken", "stack_lamps"]
 
 FORMAT = "rfvjax-khepera-scenario"
 VERSION = 1
@@ -223,6 +223,16 @@ def save(path, sc: Scenario) -> None:
     body = ",\n".join("    " + json.dumps(w) for w in walls)
     text = text[:-2] + f',\n  "walls": [\n{body}\n  ]\n}}\n'
     atomic_write(Path(path), text)
+
+
+def stack_lamps(scenarios) -> tuple[np.ndarray, np.ndarray]:
+    """Lamps of several scenarios as (E, N, 2) positions and (E, N) on flags, N the most any
+    scenario has (at least 1): shorter lists are padded with lamps that are off."""
+    N = max(1, max(len(sc.lamps) for sc in scenarios))
+    lamps, on = np.zeros((len(scenarios), N, 2)), np.zeros((len(scenarios), N), bool)
+    for i, sc in enumerate(scenarios):
+        lamps[i, :len(sc.lamps)], on[i, :len(sc.lamps)] = sc.lamps, sc.lamp_on
+    return lamps, on
 
 
 # --- geodesic distance ---------------------------------------------------------------------

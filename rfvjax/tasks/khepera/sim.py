@@ -38,7 +38,7 @@ import numpy as np
 
 from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
 from rfvjax.tasks.khepera import mjcf, robot
-from rfvjax.tasks.khepera.scenario import _bilinear
+from rfvjax.tasks.khepera.scenario import _bilinear, stack_lamps
 
 __all__ = ["TaskConfig", "World", "Env", "make_world", "make_spec", "contact_distances", "evaluate",
            "fitness_fn", "run_policy", "Evaluation", "evaluate_jit", "run_policy_jit"]
@@ -133,11 +133,7 @@ def make_world(scenarios, dtype=jnp.float32, **mjcf_kw) -> World:
                          "pass a larger max_pairs")
     m = mjcf.model(first, rangefinders=False, **mjcf_kw)
     mx = mjx.put_model(m)
-    N = max(1, max(len(sc.lamps) for sc in scenarios))
-    lamps = np.zeros((len(scenarios), N, 2))
-    on = np.zeros((len(scenarios), N), bool)
-    for i, sc in enumerate(scenarios):
-        lamps[i, :len(sc.lamps)], on[i, :len(sc.lamps)] = sc.lamps, sc.lamp_on
+    lamps, on = stack_lamps(scenarios)
     fields = [sc.distance_field for sc in scenarios]
     f = lambda a: jnp.asarray(np.asarray(a), dtype)  # noqa: E731
     return World(mx=mx, start=f([sc.start for sc in scenarios]), lamps=f(lamps), lamp_on=jnp.asarray(on),
