@@ -15,7 +15,8 @@ step = sensors, one inference step per robot, one physics step.
 
 A profile splits rfvjax's step: physics alone (``mjx.step``), physics + sensors (a hand-written
 policy), and the full loop (the remainder is the controllers' inference). Compile time apart;
-median of repeats. Appends to benchmarks/RESULTS.md unless --no-record.
+median of repeats. Appends to benchmarks/RESULTS.md unless --no-record. ``--protocol DIRS``
+instead tabulates finished ``rfvjax khepera`` results folders next to the paper's Table 2.
 """
 
 from __future__ import annotations
@@ -185,13 +186,48 @@ def run(P=50, steps=500, repeats=3, native_repeats=1):
     return rows, shares
 
 
+def protocol_table(paths) -> str:
+    """Table 2 rows from ``rfvjax khepera`` results folders (their summary.json), paper first."""
+    import json
+    from pathlib import Path
+
+    from rfvjax.experiments.khepera import CONDITIONS, PAPER_TABLE2
+
+    rows = [[f"{k} (paper)", "10 x 200", f"{v['mean']:.4f}", f"{v['best']:.4f}", f"{v['var']:.4f}", "", "", "", ""]
+            for k, v in PAPER_TABLE2.items()]
+    bounds = set()
+    for p in paths:
+        s = json.loads((Path(p) / "summary.json").read_text())
+        pr = s["protocol"]
+        bounds.add(f"{s['fitness_bound']['mean']:.4f}")
+        for cond, r in s["conditions"].items():
+            f = r["fitness"]
+            rows.append([f"rfvjax {CONDITIONS[cond]}", f"{pr['runs']} x {pr['generations']}", f"{f['mean']:.4f}",
+                         f"{f['best']:.4f}", f"{f['var']:.4f}", f"{r['best_controller']['held_out_turns_correct']:.0%}",
+                         f"{r['held_out_turns_correct_mean']:.0%}", f"{r['best_controller']['semantics']:.2f}",
+                         f"{r['wall_time_s'] / 60:.1f}"])
+    rows.append(["upper bound on this arena (`sim.fitness_bound`)", "", " / ".join(sorted(bounds)), "", "", "", "", "",
+                 ""])
+    return table(["method", "runs x gens", "mean fitness", "best", "variance", "held-out turns right, best ctrl",
+                  "held-out turns right, all runs", "corr(y1, lamp seen), best ctrl", "wall min"], rows)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pop", type=int, default=50)
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-record", action="store_true")
+    ap.add_argument("--protocol", nargs="+", metavar="RESULTS_DIR",
+                    help="instead: tabulate finished `rfvjax khepera` results folders (Table 2)")
     a = ap.parse_args(argv)
+    if a.protocol:
+        text = protocol_table(a.protocol)
+        print(text)
+        if not a.no_record:
+            record("Khepera protocol (paper Table 2)", text,
+                   {"command": "rfvjax khepera --full; python -m benchmarks.bench_khepera --protocol DIRS"})
+        return
     rows, shares = run(a.pop, a.steps, a.repeats)
     text = table(["implementation", "robots", "compile s", "run s", "robot-steps/s", "vs native 1 thread"], rows)
     total = sum(shares.values())

@@ -224,6 +224,24 @@ def test_memory_is_needed_to_turn_correctly():
     assert correct["memoryless"] == [sc.name == "RRR" for sc in FAMILY]
 
 
+def test_fitness_bound_is_a_bound_and_is_below_the_papers_best():
+    bound = sim.fitness_bound(FAMILY, 500)
+    # The same bound by a plain loop: full speed along the route, no proximity penalty.
+    for sc, b in zip(FAMILY, bound):
+        ref, left = 0.0, sc.path_length
+        for _ in range(500):
+            ref += 1 - min(max(left / sc.max_distance, 0.0), 1.0)
+            left -= robot.MAX_SPEED * mjcf.CONTROL_PERIOD
+        assert b == pytest.approx(ref / 500, abs=1e-12)
+    for mode in ("braitenberg", "light_memory", "memoryless"):
+        fit = run(mode)[0]
+        assert (fit <= bound).all(), mode
+    assert run("light_memory")[0].min() > 0.4  # the bound is not vacuous: a good controller gets half of it
+    assert (bound < 0.84).all()  # so the paper's best (0.87-0.88) cannot be reached on this arena
+    with pytest.raises(ValueError, match="steps"):
+        sim.fitness_bound(FAMILY, 0)
+
+
 # --- RFV controllers in the loop -----------------------------------------------------------
 
 SPEC = sim.make_spec(capacity=16)

@@ -58,3 +58,19 @@ def test_khepera_command_reports_a_bad_rule_file(tmp_path, capsys):
     assert "missing key 'spec'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="conditions must be distinct names"):
         X.run(tmp_path / "o", conditions=("plain", "tuned"))
+
+
+def test_protocol_table_puts_our_rows_next_to_the_papers(tmp_path):
+    from benchmarks import bench_khepera as bk
+
+    cond = {"fitness": {"mean": 0.25, "best": 0.3, "var": 0.001}, "wall_time_s": 120.0,
+            "held_out_turns_correct_mean": 0.5,
+            "best_controller": {"held_out_turns_correct": 2 / 3, "semantics": 0.42}}
+    summary = {"protocol": {"runs": 10, "generations": 200}, "fitness_bound": {"mean": 0.8296},
+               "conditions": {"plain": cond, "apriori": dict(cond, wall_time_s=60.0)}}
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    rows = bk.protocol_table([tmp_path]).splitlines()
+    assert rows[2].startswith("| RFV (paper) | 10 x 200 | 0.7728 | 0.8723 | 0.0686 |")
+    assert rows[4] == "| rfvjax RFV | 10 x 200 | 0.2500 | 0.3000 | 0.0010 | 67% | 50% | 0.42 | 2.0 |"
+    assert rows[5].startswith("| rfvjax RFV + a-priori |") and rows[5].endswith("| 1.0 |")
+    assert "| 0.8296 |" in rows[6]

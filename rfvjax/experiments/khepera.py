@@ -8,7 +8,8 @@ all its runs batched in one program sharded over the devices: ``plain`` (the RFV
 
 * ``summary.json``: settings, per-run best fitness, statistics (mean / best / variance), turn
   accuracy on the held-out scenarios, the internal unit's correlation with "a lamp was seen
-  since the last intersection", timings, versions and the paper's table;
+  since the last intersection", the arena's upper bound on fitness
+  (:func:`rfvjax.tasks.khepera.sim.fitness_bound`), timings, versions and the paper's table;
 * ``table.md``: the same next to the paper's Table 2;
 * ``best_<condition>.json``: the best controller of each condition as a rule file;
 * ``fitness_curves.png``: best-so-far fitness per generation (median and band over runs);
@@ -97,7 +98,7 @@ def _analyse(scs, tr, held_out) -> dict:
             "semantics": semantics(np.concatenate(hs), np.concatenate(flags))}
 
 
-def _table(res: dict, runs: int, generations: int) -> str:
+def _table(res: dict, runs: int, generations: int, bound: float) -> str:
     lines = ["| condition | runs x generations | mean fitness | best | variance | held-out turns right (best ctrl) "
              "| held-out turns right (all runs) | corr(y1, lamp seen) (best ctrl) |", "|---|---|---|---|---|---|---|---|"]
     for name, v in PAPER_TABLE2.items():
@@ -107,6 +108,8 @@ def _table(res: dict, runs: int, generations: int) -> str:
         lines.append(f"| **rfvjax {CONDITIONS[cond]}** | {runs} x {generations} | {s['mean']:.4f} | {s['best']:.4f} | "
                      f"{s['var']:.4f} | {r['best_controller']['held_out_turns_correct']:.0%} | "
                      f"{r['held_out_turns_correct_mean']:.0%} | {r['best_controller']['semantics']:.2f} |")
+    lines.append(f"| upper bound on this arena (full speed along the route, no proximity penalty) | | "
+                 f"{bound:.4f} | {bound:.4f} | | | | |")
     return "\n".join(lines) + "\n"
 
 
@@ -145,6 +148,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     train, everything = scenario.family(scenario.TRAIN), scenario.family()
     world = sim.make_world(train)
     fitness = sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps))  # one function object: one compilation
+    bound = sim.fitness_bound(train, steps)
     config = GAConfig(spec, pop_size=pop_size, maximize=True, init_rules=(spec.n_rule_inputs + 1, 16))
     print(f"Khepera light-signal task: {', '.join(conditions)}; {runs} runs x {generations} generations, "
           f"population {pop_size}, {len(train)} scenarios x {steps} steps, on {len(jax.devices())} "
@@ -229,6 +233,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
                      "apriori_rules": str(apriori_path) if "apriori" in conditions else None,
                      "full_protocol": runs == FULL["runs"] and generations == FULL["generations"] and pop_size == 50},
         "conditions": res,
+        "fitness_bound": {"mean": float(bound.mean()), "per_scenario": dict(zip(scenario.TRAIN, bound.tolist()))},
         "wall_time_s": sum(walls.values()),
         "compile_time_s": compile_s,
         "paper_table2": PAPER_TABLE2,
@@ -237,7 +242,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         "versions": {p: md.version(p) for p in ("jax", "jaxlib", "numpy", "mujoco", "mujoco-mjx")},
     }
     _atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    table = _table(res, runs, generations)
+    table = _table(res, runs, generations, float(bound.mean()))
     _atomic_write(out / "table.md", table)
     print(table)
     print(f"wall time {summary['wall_time_s']:.0f} s (compiling {compile_s:.0f} s); wrote {out / 'summary.json'}, "

@@ -100,7 +100,7 @@ class Scenario:
 
     @property
     def path_length(self) -> float:
-        """Geodesic distance from the start to the target, metres (the normaliser of ``d(t)``)."""
+        """Geodesic distance from the start to the target, metres."""
         return float(geodesic(self, self.start[None, :2])[0])
 
     def same_walls(self, other: "Scenario") -> bool:

@@ -41,7 +41,7 @@ from rfvjax.tasks.khepera import mjcf, robot
 from rfvjax.tasks.khepera.scenario import _bilinear, stack_lamps
 
 __all__ = ["TaskConfig", "World", "Env", "make_world", "make_spec", "contact_distances", "evaluate",
-           "fitness_fn", "run_policy", "Evaluation", "evaluate_jit", "run_policy_jit"]
+           "fitness_fn", "run_policy", "Evaluation", "evaluate_jit", "run_policy_jit", "fitness_bound"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -275,6 +275,24 @@ def fitness_fn(world: World, spec: ControllerSpec, config: TaskConfig = TaskConf
         return evaluate(world, spec, pop, config).fitness
 
     return fitness
+
+
+def fitness_bound(scenarios, steps: int = 500) -> np.ndarray:
+    """An upper bound on each scenario's fitness, whatever the controller: (E,) in [0, 1].
+
+    It takes v = 1 and a = 0 at every step and lets the geodesic distance fall as fast as the
+    robot can drive (full speed, one control period per step) from the start's distance to 0,
+    after which d stays 0. A real robot cannot do better: d is measured through the corridors,
+    so it shrinks by at most one step's travel per step, and full speed at d = 0 would need a
+    robot that drives on without leaving the target. It tells how far the paper's numbers
+    (best 0.87-0.88) are from what this arena allows.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    per_step = robot.MAX_SPEED * mjcf.CONTROL_PERIOD
+    t = np.arange(steps)  # d is read before each step's move, from the start's position at t = 0
+    return np.array([np.mean(1.0 - np.clip((sc.path_length - per_step * t) / sc.max_distance, 0.0, 1.0))
+                     for sc in scenarios])
 
 
 def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(), key=None, *,
