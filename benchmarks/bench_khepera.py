@@ -199,13 +199,24 @@ def protocol_table(paths) -> str:
     for p in paths:
         s = json.loads((Path(p) / "summary.json").read_text())
         pr = s["protocol"]
-        bounds.add(f"{s['fitness_bound']['mean']:.4f}")
+        if "fitness_bound" in s:
+            bound = s["fitness_bound"]["mean"]
+        else:  # a folder written before the bound was in the summary: it depends only on the protocol
+            from rfvjax.tasks.khepera import scenario, sim
+
+            bound = float(sim.fitness_bound(scenario.family(pr["train"]), pr["steps"]).mean())
+        bounds.add(f"{bound:.4f}")
         for cond, r in s["conditions"].items():
             f = r["fitness"]
             rows.append([f"rfvjax {CONDITIONS[cond]}", f"{pr['runs']} x {pr['generations']}", f"{f['mean']:.4f}",
                          f"{f['best']:.4f}", f"{f['var']:.4f}", f"{r['best_controller']['held_out_turns_correct']:.0%}",
                          f"{r['held_out_turns_correct_mean']:.0%}", f"{r['best_controller']['semantics']:.2f}",
                          f"{r['wall_time_s'] / 60:.1f}"])
+            if "fitness_alone" in r:
+                a = r["fitness_alone"]
+                rows.append([f"rfvjax {CONDITIONS[cond]}, each run's best re-evaluated alone",
+                             f"{pr['runs']} x {pr['generations']}", f"{a['mean']:.4f}", f"{a['best']:.4f}",
+                             f"{a['var']:.4f}", "", "", "", ""])
     rows.append(["upper bound on this arena (`sim.fitness_bound`)", "", " / ".join(sorted(bounds)), "", "", "", "", "",
                  ""])
     return table(["method", "runs x gens", "mean fitness", "best", "variance", "held-out turns right, best ctrl",

@@ -67,10 +67,12 @@ def test_protocol_table_puts_our_rows_next_to_the_papers(tmp_path):
             "held_out_turns_correct_mean": 0.5,
             "best_controller": {"held_out_turns_correct": 2 / 3, "semantics": 0.42}}
     summary = {"protocol": {"runs": 10, "generations": 200}, "fitness_bound": {"mean": 0.8296},
-               "conditions": {"plain": cond, "apriori": dict(cond, wall_time_s=60.0)}}
+               "conditions": {"plain": dict(cond, fitness_alone={"mean": 0.2, "best": 0.29, "var": 0.002}),
+                              "apriori": dict(cond, wall_time_s=60.0)}}
     (tmp_path / "summary.json").write_text(json.dumps(summary))
     rows = bk.protocol_table([tmp_path]).splitlines()
     assert rows[2].startswith("| RFV (paper) | 10 x 200 | 0.7728 | 0.8723 | 0.0686 |")
     assert rows[4] == "| rfvjax RFV | 10 x 200 | 0.2500 | 0.3000 | 0.0010 | 67% | 50% | 0.42 | 2.0 |"
-    assert rows[5].startswith("| rfvjax RFV + a-priori |") and rows[5].endswith("| 1.0 |")
-    assert "| 0.8296 |" in rows[6]
+    assert rows[5] == "| rfvjax RFV, each run's best re-evaluated alone | 10 x 200 | 0.2000 | 0.2900 | 0.0020 |  |  |  |  |"
+    assert rows[6].startswith("| rfvjax RFV + a-priori |") and rows[6].endswith("| 1.0 |")
+    assert "| 0.8296 |" in rows[7]

@@ -6,7 +6,8 @@ all its runs batched in one program sharded over the devices: ``plain`` (the RFV
 "light seen" flag). Then it evaluates every run's best controller on all eight scenarios for
 ``eval_steps`` steps and writes to ``out``:
 
-* ``summary.json``: settings, per-run best fitness, statistics (mean / best / variance), turn
+* ``summary.json``: settings, per-run best fitness as the GA recorded it and re-evaluated alone
+  (see the comment in :func:`run`), statistics (mean / best / variance), turn
   accuracy on the held-out scenarios, the internal unit's correlation with "a lamp was seen
   since the last intersection", the arena's upper bound on fitness
   (:func:`rfvjax.tasks.khepera.sim.fitness_bound`), timings, versions and the paper's table;
@@ -108,6 +109,10 @@ def _table(res: dict, runs: int, generations: int, bound: float) -> str:
         lines.append(f"| **rfvjax {CONDITIONS[cond]}** | {runs} x {generations} | {s['mean']:.4f} | {s['best']:.4f} | "
                      f"{s['var']:.4f} | {r['best_controller']['held_out_turns_correct']:.0%} | "
                      f"{r['held_out_turns_correct_mean']:.0%} | {r['best_controller']['semantics']:.2f} |")
+    for cond, r in res.items():
+        a = r["fitness_alone"]
+        lines.append(f"| rfvjax {CONDITIONS[cond]}, each run's best re-evaluated alone | {runs} x {generations} | "
+                     f"{a['mean']:.4f} | {a['best']:.4f} | {a['var']:.4f} | | | |")
     lines.append(f"| upper bound on this arena (full speed along the route, no proximity penalty) | | "
                  f"{bound:.4f} | {bound:.4f} | | | | |")
     return "\n".join(lines) + "\n"
@@ -171,6 +176,16 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
                      "rules_per_run": np.asarray(state.best.active).sum(1).tolist()}
         best[cond] = state.best
         curves[cond] = np.maximum.accumulate(np.asarray(hist["best"], np.float64), axis=1)
+
+    # The GA's figures come from evaluations in batches of the whole population. Float rounding
+    # there depends on the batch (its shape, and the lane through the compacted membership
+    # solves), and a robot grazing a wall turns a rounding difference into a bump or none, so a
+    # selected best can owe its fitness to luck. Re-evaluating each best alone (P = 1, one
+    # compiled program) gives the figure a user reproduces by running the rule file.
+    alone = jax.jit(fitness)
+    for cond in conditions:
+        fa = np.array([float(alone(jax.tree.map(lambda a: a[k:k + 1], best[cond]))[0]) for k in range(runs)])
+        res[cond].update({"fitness_alone": _stats(fa), "fitness_alone_per_run": fa.tolist()})
 
     # Every run's best controller on all eight scenarios for eval_steps steps, in one batch.
     pop = jax.tree.map(lambda *a: np.concatenate(a), *[best[c] for c in conditions])
