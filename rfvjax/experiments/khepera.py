@@ -12,7 +12,8 @@ all its runs batched in one program sharded over the devices: ``plain`` (the RFV
   since the last intersection", the arena's upper bound on fitness
   (:func:`rfvjax.tasks.khepera.sim.fitness_bound`), timings, versions and the paper's table;
 * ``table.md``: the same next to the paper's Table 2;
-* ``best_<condition>.json``: the best controller of each condition as a rule file;
+* ``best_<condition>.json``: the best controller of each condition (the run whose best scores
+  highest re-evaluated alone) as a rule file; the figures and ``best_controller`` use it too;
 * ``fitness_curves.png``: best-so-far fitness per generation (median and band over runs);
 * ``trajectory.png``: both conditions' best controllers on a held-out scenario (the paper's
   Fig. 8 kind) and ``internal_unit.png``: their internal unit over time with the steps a lamp
@@ -181,7 +182,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     # there depends on the batch (its shape, and the lane through the compacted membership
     # solves), and a robot grazing a wall turns a rounding difference into a bump or none, so a
     # selected best can owe its fitness to luck. Re-evaluating each best alone (P = 1, one
-    # compiled program) gives the figure a user reproduces by running the rule file.
+    # compiled program) gives the figure a user running that controller alone would see.
     alone = jax.jit(fitness)
     for cond in conditions:
         fa = np.array([float(alone(jax.tree.map(lambda a: a[k:k + 1], best[cond]))[0]) for k in range(runs)])
@@ -196,7 +197,8 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     for k, cond in enumerate(conditions):
         rows = range(k * runs, (k + 1) * runs)
         analyses = [_analyse(everything, {n: tr[n][i] for n in tr}, scenario.HELD_OUT) for i in rows]
-        i = int(np.argmax(res[cond]["fitness_per_run"]))
+        # The best controller is the one that is best when run alone, not the luckiest in a batch.
+        i = int(np.argmax(res[cond]["fitness_alone_per_run"]))
         res[cond].update({
             "best_run": i, "best_controller": analyses[i],
             "held_out_turns_correct_mean": float(np.mean([a["held_out_turns_correct"] for a in analyses])),
@@ -205,8 +207,9 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         })
         ctrl = jax.tree.map(lambda a: a[i], best[cond])
         rules.save(out / f"best_{cond}.json", spec, ctrl, names=NAMES,
-                   description=f"best of {runs} runs x {generations} generations ({CONDITIONS[cond]}); training "
-                               f"fitness {res[cond]['fitness']['best']:.4f}")
+                   description=f"best of {runs} runs x {generations} generations ({CONDITIONS[cond]}), run {i}; "
+                               f"training fitness {res[cond]['fitness_alone_per_run'][i]:.4f} alone, "
+                               f"{res[cond]['fitness_per_run'][i]:.4f} in the GA")
 
     # Figures.
     fig, ax = plt.subplots(figsize=(7, 4))
