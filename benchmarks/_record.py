@@ -47,6 +47,13 @@ def machine() -> str:
     )
 
 
+def report(title: str, text: str, meta: dict | None = None, *, save: bool = True, path: Path = RESULTS) -> None:
+    """Prints ``text``; with ``save`` (the scripts' default, off with --no-record) records it too."""
+    print(text)
+    if save:
+        record(title, text, meta, path=path)
+
+
 def record(title: str, text: str, meta: dict | None = None, path: Path = RESULTS) -> None:
     """Appends one dated, attributed entry; written in one call so a crash leaves no half row."""
     try:

@@ -19,9 +19,9 @@ from rfvjax import ControllerSpec
 from rfvjax.evolution import GAConfig, default_params, init, make_chunk
 
 try:
-    from benchmarks._record import record, table
+    from benchmarks._record import report, table
 except ImportError:  # run as a script from benchmarks/
-    from _record import record, table
+    from _record import report, table
 
 
 def trivial_fitness(pop):
@@ -63,11 +63,8 @@ def main(argv=None):
         rows.append([f"{'1 run' if runs is None else f'{runs} runs batched'}", "50", "32 x 6-D", f"{gps:,.0f}",
                      f"{1e3 / gps:.2f}", f"{comp:.1f}"])
     header = ["case", "population", "capacity x dim", "generations/s (all runs)", "ms/generation", "compile s"]
-    text = table(header, rows)
-    print(text)
-    if not a.no_record:
-        record("GA engine throughput (`benchmarks/bench_ga.py`)", text,
-               {"fitness": "trivial", "generations per call": a.generations, "repeats": a.repeats})
+    report("GA engine throughput (`benchmarks/bench_ga.py`)", table(header, rows),
+           {"fitness": "trivial", "generations per call": a.generations, "repeats": a.repeats}, save=not a.no_record)
 
 
 if __name__ == "__main__":

@@ -32,9 +32,9 @@ import numpy as np  # noqa: E402
 from scipy.spatial import Delaunay  # noqa: E402
 
 try:
-    from benchmarks._record import median_time, record, table
+    from benchmarks._record import median_time, report, table
 except ImportError:  # run as a script from benchmarks/
-    from _record import median_time, record, table
+    from _record import median_time, report, table
 
 
 class ScipyRFV:
@@ -233,21 +233,17 @@ def main(argv=None):
                     help="instead: tabulate finished `rfvjax khepera` results folders (Table 2)")
     a = ap.parse_args(argv)
     if a.protocol:
-        text = protocol_table(a.protocol)
-        print(text)
-        if not a.no_record:
-            record("Khepera protocol (paper Table 2)", text,
-                   {"command": "rfvjax khepera --full; python -m benchmarks.bench_khepera --protocol DIRS"})
+        report("Khepera protocol (paper Table 2)", protocol_table(a.protocol),
+               {"command": "rfvjax khepera --full; python -m benchmarks.bench_khepera --protocol DIRS"},
+               save=not a.no_record)
         return
     rows, shares = run(a.pop, a.steps, a.repeats)
     text = table(["implementation", "robots", "compile s", "run s", "robot-steps/s", "vs native 1 thread"], rows)
     total = sum(shares.values())
     text += "\n\nWhere an MJX robot-step goes (1 device, microseconds per robot-step):\n\n" + table(
         ["part", "us", "share"], [[k, f"{v:.2f}", f"{v / total:.0%}"] for k, v in shares.items()])
-    print(text)
-    if not a.no_record:
-        record(f"Khepera closed loop: robot-steps/s ({a.pop} controllers K=32 x 4 scenarios x {a.steps} steps, float32)",
-               text, {"repeats": a.repeats, "command": "python -m benchmarks.bench_khepera"})
+    report(f"Khepera closed loop: robot-steps/s ({a.pop} controllers K=32 x 4 scenarios x {a.steps} steps, float32)",
+           text, {"repeats": a.repeats, "command": "python -m benchmarks.bench_khepera"}, save=not a.no_record)
 
 
 if __name__ == "__main__":

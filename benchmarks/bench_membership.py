@@ -20,9 +20,9 @@ from scipy.spatial import Delaunay
 from rfvjax.delaunay import membership, membership_trajectory
 
 try:  # run as a script or as a module
-    from benchmarks._record import record, table
+    from benchmarks._record import report, table
 except ImportError:  # pragma: no cover
-    from _record import record, table
+    from _record import report, table
 
 
 def scipy_membership(sites: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -113,10 +113,8 @@ def main(argv=None):
     ap.add_argument("--no-record", action="store_true", help="print only; do not append to RESULTS.md")
     args = ap.parse_args(argv)
     header, rows, meta = run(Q=args.queries, P=args.population, T=args.steps, repeats=args.repeats)
-    text = table(header, rows)
-    print(text)
-    if not args.no_record:
-        record("Membership throughput (`benchmarks/bench_membership.py`)", text, meta)
+    report("Membership throughput (`benchmarks/bench_membership.py`)", table(header, rows), meta,
+           save=not args.no_record)
 
 
 if __name__ == "__main__":

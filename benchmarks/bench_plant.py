@@ -27,9 +27,9 @@ import numpy as np  # noqa: E402
 from scipy.spatial import Delaunay  # noqa: E402
 
 try:
-    from benchmarks._record import median_time, record, table
+    from benchmarks._record import median_time, report, table
 except ImportError:  # run as a script from benchmarks/
-    from _record import median_time, record, table
+    from _record import median_time, report, table
 
 BOUNDS = (-2.5, 2.5)
 
@@ -147,18 +147,14 @@ def main(argv=None):
                     help="instead: tabulate finished `rfvjax plant` results folders (Table 1)")
     a = ap.parse_args(argv)
     if a.protocol:
-        text = protocol_table(a.protocol)
-        print(text)
-        if not a.no_record:
-            record("Plant protocol (paper Table 1)", text,
-                   {"command": "rfvjax plant [--finetune]; python -m benchmarks.bench_plant --protocol DIRS"})
+        report("Plant protocol (paper Table 1)", protocol_table(a.protocol),
+               {"command": "rfvjax plant [--finetune]; python -m benchmarks.bench_plant --protocol DIRS"},
+               save=not a.no_record)
         return
     rows = run(a.repeats)
-    text = table(["implementation", "controllers", "compile s", "controller-steps/s", "vs baseline"], rows)
-    print(text)
-    if not a.no_record:
-        record("Plant closed loop: controller-steps/s (250 steps, K=40, float32)", text,
-               {"repeats": a.repeats, "command": "python -m benchmarks.bench_plant"})
+    report("Plant closed loop: controller-steps/s (250 steps, K=40, float32)",
+           table(["implementation", "controllers", "compile s", "controller-steps/s", "vs baseline"], rows),
+           {"repeats": a.repeats, "command": "python -m benchmarks.bench_plant"}, save=not a.no_record)
 
 
 if __name__ == "__main__":

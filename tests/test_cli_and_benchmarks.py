@@ -3,7 +3,7 @@
 import pytest
 
 from benchmarks import bench_membership
-from benchmarks._record import record, table
+from benchmarks._record import record, report, table
 from rfvjax import cli
 
 
@@ -14,6 +14,15 @@ def test_benchmark_smoke(tmp_path):
     record("smoke", table(header, rows), meta, path=path)
     text = path.read_text()
     assert "memberships/s" in text and "jax 0.10.2" in text
+
+
+def test_report_prints_and_records_only_when_asked(tmp_path, capsys):
+    path = tmp_path / "RESULTS.md"
+    report("dry", "| a |", save=False, path=path)
+    assert capsys.readouterr().out == "| a |\n" and not path.exists()
+    report("kept", "| b |", {"k": 1}, path=path)
+    assert capsys.readouterr().out == "| b |\n"
+    assert "## kept" in path.read_text() and "k=1" in path.read_text()
 
 
 def test_demo_writes_figures(tmp_path, capsys):

@@ -63,8 +63,6 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
         flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), pop)
         return fitness_fn(flat).reshape(R, -1)
 
-    evaluate = flat_fitness
-
     def one_gen(carry, _):
         state, params, key = carry
         if not runs:
@@ -74,7 +72,7 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
             return (state, params, key), metrics
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(key)
         pop, state = jax.vmap(lambda k, s, p: ask(k, s, p, config))(keys[:, 1], state, params)
-        fit = evaluate(pop)
+        fit = flat_fitness(pop)
         state, metrics = jax.vmap(lambda k, pp, f, s, p: tell(k, pp, f, s, p, config))(keys[:, 2], pop, fit, state,
                                                                                         params)
         return (state, params, keys[:, 0]), metrics

@@ -5,13 +5,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from rfvjax._jsonio import atomic_write
+from rfvjax._jsonio import atomic_write as _atomic_write  # temporary file, fsync, rename
 
 __all__ = ["_atomic_write", "_savefig", "_compile_clock"]
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    atomic_write(path, text)  # temporary file, fsync, rename
 
 
 def _savefig(fig, path: Path) -> None:
