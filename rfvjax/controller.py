@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax import delaunay
+from rfvjax.ordered import matvec, vecmat
 
 __all__ = ["ControllerSpec", "Controller", "InferenceState", "prepare", "init_state", "step", "refresh", "closed_loop", "population_closed_loop", "rollout",
            "empty", "normalize_inputs"]
@@ -129,8 +130,8 @@ def prepare(spec: ControllerSpec, ctrl: Controller) -> delaunay.SiteSet:
 
 def _outputs(spec, ctrl, ss, lp, I):
     mu = delaunay.weights(ss, jax.lax.stop_gradient(lp), I)
-    rule_out = ctrl.coeffs[..., 0] + jnp.einsum("koj,j->ko", ctrl.coeffs[..., 1:], I)
-    O = mu @ rule_out
+    rule_out = ctrl.coeffs[..., 0] + matvec(ctrl.coeffs[..., 1:], I)
+    O = vecmat(mu, rule_out)
     return O[: spec.n_outputs], O[spec.n_outputs:]
 
 
@@ -163,7 +164,7 @@ def _basic_outputs(spec, G, ss, lp, I):
     K = ss.rep.shape[0]
     w = delaunay.basic_weights(ss, lp, I)
     g = G[jnp.minimum(lp.basis, K - 1)]  # (n+1, m+r, n+1); virtual vertices carry w = 0
-    O = w @ (g[..., 0] + jnp.sum(g[..., 1:] * I, axis=-1))
+    O = vecmat(w, g[..., 0] + matvec(g[..., 1:], I))
     return O[: spec.n_outputs], O[spec.n_outputs:]
 
 
@@ -188,6 +189,15 @@ def population_closed_loop(spec: ControllerSpec, pop: Controller, observe, advan
     if T < 1:
         raise ValueError(f"T must be >= 1, got {T}")
     B, dt = pop.sites.shape[0], pop.sites.dtype
+    if B == 1:
+        # XLA squeezes a batch of one away and fuses the loop differently, and fused multiply-
+        # adds then round differently: a lone controller runs as two identical ones, so that
+        # its results are bit for bit those it gets in any batch.
+        two = lambda tree: jax.tree.map(lambda a: jnp.concatenate([a, a]), tree)  # noqa: E731
+        h0 = None if h0 is None else jnp.broadcast_to(jnp.asarray(h0, dt), (1, spec.n_internal))
+        out = population_closed_loop(spec, two(pop), observe, advance, two(env0), T, None if h0 is None else two(h0),
+                                     compact=compact)
+        return jax.tree.map(lambda a: a[:1], out)
     ss = jax.vmap(lambda c: prepare(spec, c))(pop)
     G = jax.vmap(delaunay.grouped)(ss, pop.coeffs)
     obs = jax.vmap(lambda env: jnp.asarray(observe(env), dt))

@@ -35,6 +35,11 @@ sites are active:
   final basis exactly to verify it (:func:`solve_from_anchors`); rollouts start from the
   previous step's basis (:func:`solve_dual`), which typically needs no pivot at all.
 
+* A query's result does not depend on the batch it is solved in, bit for bit: sums and small
+  products add in a fixed order (:mod:`rfvjax.ordered`), a lone query is solved as two, and the
+  compacted batch solvers resume a lane's pivots exactly, so every lane follows the pivot path
+  it would follow alone.
+
 Everything here is pure and traceable; jit and vmap are the caller's.
 """
 
@@ -46,6 +51,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from rfvjax.ordered import fsum, matmul, matvec, vecmat
 
 __all__ = [
     "SiteSet",
@@ -72,6 +79,9 @@ __all__ = [
 # Moderate on purpose: its vertices enter the basis outside the hull and huge coordinates would
 # cost precision in float32.
 _MARGIN = 2.0
+
+# Pivot cap of every dual simplex solve (a lane that reaches it reports converged=False).
+_MAX_DUAL_PIVOTS = 100
 
 
 def _tols(dtype):
@@ -130,18 +140,11 @@ class Info(NamedTuple):
     pivots: jax.Array  # int32, same batch shape as the queries
 
 
-# Small products written as multiply-and-sum: under vmap XLA:CPU turns jnp.dot on 7x7 blocks
-# into batched GEMM calls with a large fixed cost each, while these fuse into plain loops.
-def _mv(M, v):
-    return jnp.sum(M * v[None, :], axis=1)
-
-
-def _vm(v, M):
-    return jnp.sum(v[:, None] * M, axis=0)
-
-
-def _mm(A, B):
-    return jnp.sum(A[:, :, None] * B[None, :, :], axis=1)
+# Small products as fixed-order multiply-and-add (rfvjax.ordered): under vmap XLA:CPU turns
+# jnp.dot on 7x7 blocks into batched GEMM calls with a large fixed cost each, and a reduction's
+# order of addition would depend on the batch; these fuse into plain loops and give every lane
+# the same bits in any batch.
+_mv, _vm, _mm = matvec, vecmat, matmul
 
 
 def _virtual_vertices(n: int, dtype) -> jax.Array:
@@ -170,8 +173,8 @@ def build(sites: jax.Array, active: jax.Array) -> SiteSet:
     C = jnp.stack(
         [
             jnp.concatenate([jnp.zeros((K,), dtype), jnp.ones((n + 1,), dtype)]),
-            jnp.concatenate([jnp.sum(u * u, axis=1), zeros]),
-            jnp.concatenate([jnp.einsum("ki,ij,kj->k", u, Q, u), zeros]),
+            jnp.concatenate([fsum(u * u, 1), zeros]),
+            jnp.concatenate([fsum(vecmat(u, Q) * u, 1), zeros]),
         ]
     )
     same = jnp.all(sites[:, None, :] == sites[None, :, :], axis=-1) & active[:, None] & active[None, :]
@@ -348,25 +351,45 @@ def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200, enabled=True)
     return st._replace(converged=~go)
 
 
-def solve_dual(ss: SiteSet, st: LPState, x: jax.Array, max_pivots: int = 100) -> LPState:
-    """Warm solve for query x from a dual-feasible basis (any optimal basis of this site set)."""
+class _DualCarry(NamedTuple):
+    """Everything the dual simplex loop carries: a stopped solve resumes exactly where it was."""
+
+    st: LPState
+    degen: jax.Array  # () int32 consecutive non-improving pivots
+    bland: jax.Array  # () bool: Bland's rule is on (after two non-improving pivots)
+    go: jax.Array  # () bool: infeasible and a column could enter at the last pivot
+
+
+def _dual_leaving(st: LPState, bland, feas_tol):
+    neg = st.xB < -feas_tol
+    r_bland = jnp.argmin(jnp.where(neg, st.basis, jnp.iinfo(jnp.int32).max))
+    return jnp.where(bland, r_bland, jnp.argmin(st.xB)), jnp.any(neg)
+
+
+def _dual_start(ss: SiteSet, st: LPState, x: jax.Array) -> _DualCarry:
+    feas_tol = _tols(ss.A.dtype)[0]
+    st = st._replace(xB=_mv(st.Binv, _rhs(x)), pivots=jnp.zeros((), jnp.int32))
+    no = jnp.zeros((), bool)
+    return _DualCarry(st, jnp.zeros((), jnp.int32), no, _dual_leaving(st, no, feas_tol)[1])
+
+
+def _dual_run(ss: SiteSet, c: _DualCarry, x: jax.Array, limit) -> _DualCarry:
+    """Dual simplex pivots from carry ``c`` until optimal, stuck, or ``c.st.pivots == limit``.
+
+    Running to ``limit`` a and then on to ``limit`` b gives the same carry, bit for bit, as
+    running to b at once: the batched solver relies on it so that a lane's result never depends
+    on which stage of compaction it was finished in.
+    """
     N = ss.A.shape[1]
     feas_tol, piv_tol, tols = _tols(ss.A.dtype)
     b = _rhs(x)
-    st = st._replace(xB=_mv(st.Binv, b), pivots=jnp.zeros((), jnp.int32))
-
-    def leaving(st, bland):
-        neg = st.xB < -feas_tol
-        r_bland = jnp.argmin(jnp.where(neg, st.basis, jnp.iinfo(jnp.int32).max))
-        return jnp.where(bland, r_bland, jnp.argmin(st.xB)), jnp.any(neg)
 
     def cond(c):
-        st, _, _, go = c
-        return go & (st.pivots < max_pivots)
+        return c.go & (c.st.pivots < limit)
 
     def body(c):
         st, degen, bland, _ = c
-        r, _ = leaving(st, bland)
+        r, _ = _dual_leaving(st, bland, feas_tol)
         alpha = _vm(st.Binv[r], ss.A)
         elig = ss.allowed & ~_basic_mask(st, N) & (alpha < -piv_tol)
         ratios = _lex_clamp(st.D, tols) / jnp.where(elig, -alpha, 1.0)
@@ -378,13 +401,21 @@ def solve_dual(ss: SiteSet, st: LPState, x: jax.Array, max_pivots: int = 100) ->
         flat = jnp.all(ratios[:, q] <= jnp.asarray(tols, ratios.dtype))
         degen = jnp.where(flat, degen + 1, 0)
         bland = bland | (degen >= 2)
-        return st, degen, bland, ok & leaving(st, bland)[1]
+        return _DualCarry(st, degen, bland, ok & _dual_leaving(st, bland, feas_tol)[1])
 
-    init = (st, jnp.zeros((), jnp.int32), jnp.zeros((), bool), leaving(st, jnp.zeros((), bool))[1])
-    st, _, _, go = jax.lax.while_loop(cond, body, init)
+    return jax.lax.while_loop(cond, body, c)
+
+
+def _dual_result(ss: SiteSet, c: _DualCarry) -> LPState:
     # Converged means primal feasible: a lane can also stop because no column may enter, which
     # exact arithmetic rules out but rounding on flat site sets does not.
-    return st._replace(converged=~go & jnp.all(st.xB >= -feas_tol))
+    feas_tol = _tols(ss.A.dtype)[0]
+    return c.st._replace(converged=~c.go & jnp.all(c.st.xB >= -feas_tol))
+
+
+def solve_dual(ss: SiteSet, st: LPState, x: jax.Array, max_pivots: int = _MAX_DUAL_PIVOTS) -> LPState:
+    """Warm solve for query x from a dual-feasible basis (any optimal basis of this site set)."""
+    return _dual_result(ss, _dual_run(ss, _dual_start(ss, st, x), x, max_pivots))
 
 
 def weights(ss: SiteSet, st: LPState, x: jax.Array) -> jax.Array:
@@ -402,8 +433,8 @@ def _weights(ss: SiteSet, basis, Binv, x):
     xB = xB + _mv(Binv, b - _mv(ss.A[:, basis], xB))
     w = jnp.where(basis < K, jnp.maximum(xB, 0.0), 0.0)
     # One-hot sums rather than a scatter: scatters are slow under vmap on XLA:CPU.
-    mu = jnp.sum(jnp.where(basis[None, :] == jnp.arange(K)[:, None], w[None, :], 0.0), axis=1)
-    mu = mu / jnp.maximum(jnp.sum(mu), jnp.finfo(w.dtype).tiny)
+    mu = fsum(jnp.where(basis[None, :] == jnp.arange(K)[:, None], w[None, :], 0.0), 1)
+    mu = mu / jnp.maximum(fsum(mu), jnp.finfo(w.dtype).tiny)
     return mu[ss.rep] * ss.share
 
 
@@ -420,7 +451,7 @@ def basic_weights(ss: SiteSet, st: LPState, x: jax.Array) -> jax.Array:
     xB = _mv(Binv, b)
     xB = xB + _mv(Binv, b - _mv(ss.A[:, st.basis], xB))  # one refinement step, as in weights
     w = jnp.where(st.basis < K, jnp.maximum(xB, 0.0), 0.0)
-    return w / jnp.maximum(jnp.sum(w), jnp.finfo(w.dtype).tiny)
+    return w / jnp.maximum(fsum(w), jnp.finfo(w.dtype).tiny)
 
 
 def grouped(ss: SiteSet, values: jax.Array) -> jax.Array:
@@ -429,7 +460,8 @@ def grouped(ss: SiteSet, values: jax.Array) -> jax.Array:
     ``weights @ values``."""
     K = ss.rep.shape[0]
     to_rep = jnp.where(ss.rep[None, :] == jnp.arange(K)[:, None], ss.share[None, :], 0.0)  # (rep, site)
-    return jnp.tensordot(to_rep.astype(values.dtype), values, axes=1)
+    to_rep = to_rep.astype(values.dtype).reshape(to_rep.shape + (1,) * (values.ndim - 1))
+    return fsum(to_rep * values[None], 1)
 
 
 def solve_dual_batch(ss: SiteSet, st: LPState, x: jax.Array, first_cap: int = 0,
@@ -448,54 +480,48 @@ def solve_dual_batch(ss: SiteSet, st: LPState, x: jax.Array, first_cap: int = 0,
     lane-step there against 5.5 for stages ((2, 1), (4, 2), (16, 4)) and last 64, and 10 for a
     plain vmap (random controllers).
 
-    The result is the solve_dual result for every lane (the optimal basis is unique under the
-    lexicographic costs; the tests compare bases); only the pivot count of a restarted lane
-    may differ.
+    Every lane's result is :func:`solve_dual`'s for that lane alone, bit for bit (pivot counts
+    included): a stage resumes a lane's solver state exactly (:func:`_dual_run`), so which
+    stage finishes a lane, and hence the batch around it, changes nothing.
     """
     B = x.shape[0]
-    solve = lambda cap: jax.vmap(lambda s, t, q: solve_dual(s, t, q, max_pivots=cap))  # noqa: E731
     take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
     put = lambda tree, i, sub: jax.tree.map(lambda a, b: a.at[i].set(b), tree, sub)  # noqa: E731
+    run = jax.vmap(lambda s, c, q, lim: _dual_run(s, c, q, lim))
 
-    def stage(st, tried, M, cap):
-        todo = ~st.converged & ~tried
-        idx = jnp.argsort(~todo)[:M]  # unfinished lanes first (stable)
-        sub = solve(cap)(take(ss, idx), take(st, idx), x[idx])
-        sub = sub._replace(pivots=sub.pivots + st.pivots[idx])
-        keep = todo[idx]  # lanes pulled in only to fill the batch keep their state
-        sub = jax.tree.map(lambda n, o: jnp.where(keep.reshape(keep.shape + (1,) * (n.ndim - 1)), n, o),
-                           sub, take(st, idx))
-        return put(st, idx, sub), tried.at[idx].set(tried[idx] | (keep & (cap >= _MAX_DUAL_PIVOTS)))
+    def todo(c):
+        return c.go & (c.st.pivots < _MAX_DUAL_PIVOTS)
 
-    st = solve(first_cap)(ss, st, x)
-    tried = jnp.zeros((B,), bool)
+    def stage(c, M, cap):
+        idx = jnp.argsort(~todo(c))[:M]  # unfinished lanes first (stable)
+        sub = take(c, idx)
+        # Lanes pulled in only to fill the batch are finished: their loop does not run.
+        limit = jnp.minimum(sub.st.pivots + cap, _MAX_DUAL_PIVOTS)
+        return put(c, idx, run(take(ss, idx), sub, x[idx], limit))
+
+    c = jax.vmap(_dual_start)(ss, st, x)
+    c = run(ss, c, x, jnp.full((B,), first_cap, jnp.int32))
     for div, cap in stages:
-        st, tried = stage(st, tried, max(1, B // div), cap)
+        c = stage(c, max(1, B // div), cap)
     M = max(1, B // last)
 
-    def cond(c):
-        st, tried = c
-        return jnp.any(~st.converged & ~tried)
-
     def few_left():
-        return jax.lax.while_loop(cond, lambda c: stage(*c, M, _MAX_DUAL_PIVOTS), (st, tried))[0]
+        return jax.lax.while_loop(lambda c: jnp.any(todo(c)), lambda c: stage(c, M, _MAX_DUAL_PIVOTS), c)
 
     def many_left():
         # Wild batches (diverging loops, random initial populations) can leave far more than M
         # lanes: finishing them M at a time would serialise the batch, so all go at once.
-        todo = ~st.converged & ~tried
-        new = solve(_MAX_DUAL_PIVOTS)(ss, st, x)
-        new = new._replace(pivots=new.pivots + st.pivots)
-        return jax.tree.map(lambda n, o: jnp.where(todo.reshape(todo.shape + (1,) * (n.ndim - 1)), n, o), new, st)
+        return run(ss, c, x, jnp.full((B,), _MAX_DUAL_PIVOTS, jnp.int32))
 
-    return jax.lax.cond(jnp.sum(~st.converged & ~tried) > 4 * M, many_left, few_left)
+    c = jax.lax.cond(jnp.sum(todo(c)) > 4 * M, many_left, few_left)
+    return jax.vmap(_dual_result)(ss, c)
 
 
 def build_anchors(ss: SiteSet, sites: jax.Array, active: jax.Array) -> Anchors:
     """One anchor per active site, pulled slightly towards the sites' centroid, solved cold."""
     active = active.astype(bool)
     w = active.astype(sites.dtype)
-    centroid = (w @ sites) / jnp.maximum(jnp.sum(w), 1.0)
+    centroid = vecmat(w, sites) / jnp.maximum(fsum(w), 1.0)
     # Inside the hull (a convex combination), off every face generically, close to its site.
     points = 0.93 * sites + 0.07 * centroid
     solved = jax.vmap(lambda p: solve_primal(ss, p))(points)
@@ -523,7 +549,7 @@ def _virtual_inverse(ss: SiteSet):
 
 
 def _tableau_start(ss: SiteSet, anchors: Anchors, x) -> tuple[_Tableau, LPState]:
-    d = jnp.sum((anchors.points - x) ** 2, axis=1)
+    d = fsum((anchors.points - x) ** 2, 1)
     i = jnp.argmin(jnp.where(anchors.valid, d, jnp.inf))
     start = jax.tree.map(lambda a: a[i], anchors.states)
     T = anchors.tableaux[i]
@@ -602,8 +628,6 @@ def _primal_fallback(ss: SiteSet, st: LPState, x) -> LPState:
     return out._replace(pivots=jnp.where(st.converged, st.pivots, st.pivots + cold.pivots))
 
 
-_MAX_DUAL_PIVOTS = 100
-
 
 def solve_from_anchors(ss: SiteSet, anchors: Anchors, x: jax.Array) -> LPState:
     """Cold solve of one query: dual simplex from the nearest anchor's basis.
@@ -624,19 +648,30 @@ def _solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 
     """:func:`solve_from_anchors` for a chunk of queries, without lock-step waste.
 
     Under vmap every lane runs until the slowest is done (up to ~12 pivots where the mean is
-    ~3). So all lanes get ``first_cap`` pivots, then the few unfinished ones are gathered into
-    a quarter-size batch that runs to the end, and scattered back. Lanes beyond that batch are
-    caught by the verifier, so the result never depends on the compaction.
+    ~3). So all lanes get ``first_cap`` pivots, then the unfinished ones are gathered into
+    quarter-size batches that run to the end, and scattered back (all at once when more than
+    two such batches would be needed). :func:`_tableau_run` resumes a lane exactly, so every
+    query gets the result it would get alone, whatever the chunk around it.
     """
     Q = qs.shape[0]
     tab, start = jax.vmap(lambda q: _tableau_start(ss, anchors, q))(qs)
     tab = jax.vmap(lambda t: _tableau_run(ss, t, first_cap))(tab)
     feas_tol = _tols(ss.A.dtype)[0]
-    todo = jnp.any(tab.xB < -feas_tol, axis=1) & (tab.pivots < _MAX_DUAL_PIVOTS)
+    run = jax.vmap(lambda t: _tableau_run(ss, t, _MAX_DUAL_PIVOTS))
+
+    def todo(tab):
+        return jnp.any(tab.xB < -feas_tol, axis=1) & (tab.pivots < _MAX_DUAL_PIVOTS)
+
     M = max(1, Q // 4)
-    idx = jnp.argsort(~todo)[:M]  # unfinished lanes first
-    rest = jax.vmap(lambda t: _tableau_run(ss, t, _MAX_DUAL_PIVOTS))(jax.tree.map(lambda a: a[idx], tab))
-    tab = jax.tree.map(lambda a, r: a.at[idx].set(r), tab, rest)
+
+    def rounds():
+        def one_round(tab):
+            idx = jnp.argsort(~todo(tab))[:M]  # unfinished lanes first; finished ones do not move
+            return jax.tree.map(lambda a, r: a.at[idx].set(r), tab, run(jax.tree.map(lambda a: a[idx], tab)))
+
+        return jax.lax.while_loop(lambda t: jnp.any(todo(t)), one_round, tab)
+
+    tab = jax.lax.cond(jnp.sum(todo(tab)) > 2 * M, lambda: run(tab), rounds)
     st = jax.vmap(lambda t, s0, q: _tableau_finish(ss, t, s0, q))(tab, start, qs)
     # Chunk-level branch: the fallback's set-up is only paid by chunks that need it.
     fallback = jax.vmap(lambda s, q: _primal_fallback(ss, s, q))
@@ -647,6 +682,8 @@ def _solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 
 
 def membership_info(sites, active, x, *, chunk: int = 1024):
     """Like :func:`membership`, also returning :class:`Info` (convergence flag, pivot counts)."""
+    if not isinstance(chunk, (int, np.integer)) or chunk < 2:
+        raise ValueError(f"chunk must be an int >= 2, got {chunk!r}")
     sites, active, x = _check(sites, active, x)
     return _membership_info(sites, active, x, chunk)
 
@@ -655,8 +692,6 @@ def membership_info(sites, active, x, *, chunk: int = 1024):
 def _membership_info(sites, active, x, chunk):
     # Jitted here so that eager callers compile once per shape; inside a caller's jit it inlines.
     n = sites.shape[1]
-    ss = build(sites, active)
-    anchors = build_anchors(ss, sites, active)
     batch = x.shape[:-1]
     flat = x.reshape((-1, n))
 
@@ -665,6 +700,15 @@ def _membership_info(sites, active, x, chunk):
         return jax.vmap(lambda s, q: weights(ss, s, q))(st, qs), st.converged, st.pivots
 
     Q = flat.shape[0]
+    if Q == 1:
+        # A batch of one is squeezed away and compiled with other fusions (fused multiply-adds
+        # round differently): a lone query is solved as two, so that it gets the bits it gets
+        # in any batch.
+        mu, info = _membership_info(sites, active, jnp.concatenate([flat, flat]), chunk)
+        K = sites.shape[0]
+        return mu[:1].reshape(batch + (K,)), Info(info.converged[:1].reshape(batch), info.pivots[:1].reshape(batch))
+    ss = build(sites, active)
+    anchors = build_anchors(ss, sites, active)
     if Q > chunk:
         pad = (-Q) % chunk
         padded = jnp.concatenate([flat, jnp.broadcast_to(flat[-1:], (pad, n))]) if pad else flat
@@ -769,7 +813,7 @@ def track(ss: SiteSet, st: LPState, xs: jax.Array, block: int = 32):
 
         def body(c):
             st, t0, bases, Binvs, conv, piv = c
-            xB_all = jnp.sum(st.Binv[None] * b_all[:, None, :], axis=-1)  # (R, n+1)
+            xB_all = matvec(st.Binv[None], b_all)  # (R, n+1)
             bad = jnp.any(xB_all < -feas_tol, axis=1) & (steps >= t0)
             t_bad = jnp.where(jnp.any(bad), jnp.argmax(bad), R)
             keep = (steps >= t0) & (steps < t_bad)

@@ -231,10 +231,9 @@ def test_batched_compacted_solve_equals_per_lane_solve(jump):
         one = jax.jit(jax.vmap(delaunay.solve_dual))(ss, st0, jnp.asarray(x1))
         batch = jax.jit(delaunay.solve_dual_batch)(ss, st0, jnp.asarray(x1))
         assert bool(one.converged.all()) and bool(batch.converged.all())
-        np.testing.assert_array_equal(np.sort(np.asarray(batch.basis), 1), np.sort(np.asarray(one.basis), 1))
-        mu1 = jax.vmap(delaunay.weights)(ss, one, jnp.asarray(x1))
-        mu2 = jax.vmap(delaunay.weights)(ss, batch, jnp.asarray(x1))
-        np.testing.assert_allclose(np.asarray(mu2), np.asarray(mu1), atol=1e-12)
+        # Stages resume a lane's solver exactly: the same bits as the lane alone, pivots included.
+        for f in delaunay.LPState._fields:
+            np.testing.assert_array_equal(np.asarray(getattr(batch, f)), np.asarray(getattr(one, f)), err_msg=f)
         piv = np.asarray(one.pivots)
         # The cases really exercise the stages: some lanes pivot beyond every stage cap.
         assert piv.max() > 10 if jump == 1.0 else (0 < piv.mean() < 1.5)
@@ -283,3 +282,25 @@ def test_outside_hull_is_continuous_partition():
     _check_partition(mu)
     assert np.abs(np.diff(mu, axis=0)).max() < 0.1  # steep near the hull's corners, never a jump
     assert delaunay.Info._fields == ("converged", "pivots")
+
+
+@pytest.mark.parametrize("x64", [True, False], ids=["float64", "float32"])
+def test_batched_queries_equal_queries_one_at_a_time_bit_for_bit(x64):
+    """A query's memberships do not depend on the batch it is solved in: the same bits alone, in
+    a batch (with compacted pivot rounds) and under a vmap of single queries."""
+    rng = np.random.default_rng(5)
+    with jax.enable_x64(x64):
+        dt = jnp.float64 if x64 else jnp.float32
+        sites, active = _padded(rng.random((24, 4)))
+        sites, active = jnp.asarray(sites, dt), jnp.asarray(active)
+        # Inside the hull, outside it, and on faces of the cube (clipped inputs).
+        x = np.concatenate([_inside_queries(rng, np.asarray(sites[:24]), 40), rng.random((40, 4)),
+                            np.clip(rng.uniform(-0.3, 1.3, (40, 4)), 0, 1)])
+        x = jnp.asarray(x, dt)
+        mu, info = _info(sites, active, x)
+        assert bool(info.converged.all()) and int(info.pivots.max()) > 5  # compaction rounds really ran
+        one = np.stack([np.asarray(_info(sites, active, x[i])[0]) for i in range(0, 120, 7)])
+        np.testing.assert_array_equal(one, np.asarray(mu)[::7])
+        per_query = jax.jit(jax.vmap(lambda q: membership(sites, active, q)))(x)
+        np.testing.assert_array_equal(np.asarray(per_query), np.asarray(mu))
+        np.testing.assert_array_equal(np.asarray(_info(sites, active, x[::-1])[0]), np.asarray(mu)[::-1])

@@ -168,11 +168,12 @@ def test_batched_runs_sharded_equal_unsharded():
     s2, h2 = evolve(2, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False, shard=False)
     assert h1["best"].shape == (2, 4)
     assert len(s1.population.sites.sharding.device_set) == 2  # really spread over both devices
-    # XLA compiles a per-device batch of one run differently from a batch of two, so floats may
-    # differ in the last bit; every discrete outcome (which rules exist) must be identical.
-    np.testing.assert_array_equal(np.asarray(s1.population.active), np.asarray(s2.population.active))
+    # One run per device (padded to two inside, rfvjax.ordered) against two runs on one device:
+    # the same bits, states and histories alike.
     for x, y in zip(jax.tree.leaves(s1), jax.tree.leaves(s2)):
-        np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for k in h1:
+        np.testing.assert_array_equal(h1[k], h2[k])
     assert not np.array_equal(np.asarray(s1.population.sites[0]), np.asarray(s1.population.sites[1]))
 
 

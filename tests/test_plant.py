@@ -1,5 +1,6 @@
 """The plant task against plain Python loops, fine-tuning against finite differences, the CLI."""
 
+import functools
 import json
 import math
 
@@ -11,7 +12,7 @@ import pytest
 from benchmarks.bench_plant import python_closed_loop
 from rfvjax import cli, rules
 from rfvjax.controller import Controller
-from rfvjax.evolution import FinetuneConfig, finetune
+from rfvjax.evolution import FinetuneConfig, GAConfig, evolve, finetune
 from rfvjax.tasks import plant
 
 SPEC = plant.make_spec(capacity=20)
@@ -127,7 +128,7 @@ def test_cli_tiny_protocol_writes_every_file_and_improves(tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert s["protocol"]["runs"] == 2 and s["finetune"]["every"] == 3 and len(s["rms_per_run"]) == 2
     assert s["rms"]["best"] < s["rms_generation0"]["best"]  # evolution + fine-tuning improved on generation 0
-    assert s["best_rms_recomputed"] == pytest.approx(s["rms"]["best"], rel=1e-3)
+    assert s["best_rms_recomputed"] == s["rms"]["best"] and s["best_rms_recomputed_identical"]  # batch-invariant
     table = (out / "table.md").read_text()
     assert "RFV (paper)" in table and "0.0775" in table and "rfvjax GA + fine-tuning" in table
     spec, ctrl = rules.load(out / "best_rules.json")
@@ -146,3 +147,42 @@ def test_cli_refuses_bad_arguments(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["plant", *argv])
     assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- lane invariance
+@functools.lru_cache(maxsize=1)
+def _evolved():
+    """Two short GA runs of the plant task, sharded over the two forced host devices (one run
+    each) and not; the plant's own fitness on a short horizon."""
+    fit = plant.population_rms(SPEC, plant.reference()[:60])
+    cfg = GAConfig(SPEC, pop_size=16, init_rules=(4, 12))
+    runs = [evolve(1, fit, cfg, generations=4, chunk=2, runs=2, progress=False, shard=sh) for sh in (True, False)]
+    return fit, runs
+
+
+def test_evolve_sharded_over_two_devices_equals_one_device_bit_for_bit():
+    assert jax.device_count() == 2  # conftest forces two host devices
+    _, ((s1, h1), (s2, h2)) = _evolved()
+    assert len(s1.population.sites.sharding.device_set) == 2  # really one run per device
+    for x, y in zip(jax.tree.leaves(s1), jax.tree.leaves(s2)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert h1.keys() == h2.keys()
+    for k in h1:
+        np.testing.assert_array_equal(h1[k], h2[k])
+    assert not np.array_equal(h1["best"][0], h1["best"][1])  # two different runs
+
+
+def test_fitness_of_evolved_controllers_does_not_depend_on_the_batch():
+    fit, ((state, _), _) = _evolved()
+    pop = jax.tree.map(lambda a: jnp.asarray(a).reshape((-1,) + a.shape[2:]), state.population)  # 32 individuals
+    f = jax.jit(fit)
+    full = np.asarray(f(pop))
+    assert np.isfinite(full).all() and np.unique(full).size > 8  # varied, evolved controllers
+    perm = np.random.default_rng(0).permutation(32)
+    np.testing.assert_array_equal(np.asarray(f(jax.tree.map(lambda a: a[perm], pop))), full[perm])
+    for b in (1, 3, 16):
+        got = np.concatenate([np.asarray(f(jax.tree.map(lambda a: a[i:i + b], pop))) for i in range(0, 32 - 32 % b, b)])
+        np.testing.assert_array_equal(got, full[:len(got)], err_msg=f"sub-batches of {b}")
+    # The single-controller entry point agrees too.
+    one = jax.tree.map(lambda a: a[5], pop)
+    assert float(plant.rms(SPEC, one, plant.reference()[:60])) == full[5]

@@ -58,12 +58,14 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
     function and configuration compile nothing new.
     """
 
-    def flat_fitness(pop):
+    def flat_fitness(pop, real):
+        # Only the first ``real`` runs are evaluated: the others are copies (see chunk).
+        first = jax.tree.map(lambda a: a[:real].reshape((-1,) + a.shape[2:]), pop)
+        fit = fitness_fn(first).reshape(real, -1)
         R = pop.sites.shape[0]
-        flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), pop)
-        return fitness_fn(flat).reshape(R, -1)
+        return fit if R == real else jnp.concatenate([fit] * (R // real))
 
-    def one_gen(carry, _):
+    def one_gen(carry, _, real=None):
         state, params, key = carry
         if not runs:
             key, k_ask, k_tell = jax.random.split(key, 3)
@@ -72,12 +74,21 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
             return (state, params, key), metrics
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(key)
         pop, state = jax.vmap(lambda k, s, p: ask(k, s, p, config))(keys[:, 1], state, params)
-        fit = flat_fitness(pop)
+        fit = flat_fitness(pop, real or key.shape[0])
         state, metrics = jax.vmap(lambda k, pp, f, s, p: tell(k, pp, f, s, p, config))(keys[:, 2], pop, fit, state,
                                                                                         params)
         return (state, params, keys[:, 0]), metrics
 
     def chunk(carry):
+        if runs and carry[0].fitness.shape[0] == 1:
+            # One run on a device: XLA would squeeze the runs axis away and compile ask/tell with
+            # other fusions (fused multiply-adds round differently) than for a block of several
+            # runs. The run goes through as two identical ones, evaluated once, so results do not
+            # depend on the device count.
+            two = jax.tree.map(lambda a: jnp.concatenate([a, a]), carry)
+            two, metrics = jax.lax.scan(functools.partial(one_gen, real=1), two, None, length=length)
+            out = two, jax.tree.map(lambda m: jnp.moveaxis(m, 0, -1), metrics)
+            return jax.tree.map(lambda a: a[:1], out)
         carry, metrics = jax.lax.scan(one_gen, carry, None, length=length)
         return carry, jax.tree.map(lambda m: jnp.moveaxis(m, 0, -1), metrics) if runs else metrics
 
@@ -95,6 +106,9 @@ def make_refine(fitness_fn: Callable, config: GAConfig, ft: FinetuneConfig, runs
     populations (per run, sharded like :func:`make_chunk`); returns (carry, gain per run)."""
 
     def local(state):
+        if state.fitness.shape[0] == 1:  # one run on a device: as two, like make_chunk's
+            new, gain = local(jax.tree.map(lambda a: jnp.concatenate([a, a]), state))
+            return jax.tree.map(lambda a: a[:1], new), gain[:1]
         pop, fit, gain = finetune(fitness_fn, state.population, state.fitness, ft, config.maximize)
         return jax.vmap(lambda s, p, f: revise(s, p, f, config))(state, pop, fit), gain
 

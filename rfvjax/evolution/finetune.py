@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import optax
 
 from rfvjax.controller import Controller
+from rfvjax.ordered import fsum
 
 __all__ = ["FinetuneConfig", "finetune"]
 
@@ -46,8 +47,22 @@ class FinetuneConfig:
             raise ValueError(f"FinetuneConfig: learning_rate and clip must be > 0, got {self}")
 
 
+def _clip_by_norm(max_norm: float):
+    """``optax.clip_by_global_norm`` with the norm summed in a fixed order (rfvjax.ordered): an
+    individual's update must not depend on how many others are fine-tuned beside it."""
+
+    def clip(updates, params=None):
+        del params
+        leaves = jax.tree.leaves(updates)
+        norm = jnp.sqrt(fsum(jnp.concatenate([jnp.ravel(g * g) for g in leaves])))
+        scale = jnp.where(norm < max_norm, 1.0, max_norm / jnp.where(norm < max_norm, 1.0, norm))
+        return jax.tree.map(lambda g: g * scale.astype(g.dtype), updates)
+
+    return optax.stateless(clip)
+
+
 def _optimizer(config: FinetuneConfig):
-    return optax.chain(optax.zero_nans(), optax.clip_by_global_norm(config.clip), optax.adam(config.learning_rate))
+    return optax.chain(optax.zero_nans(), _clip_by_norm(config.clip), optax.adam(config.learning_rate))
 
 
 def finetune(fitness_fn: Callable[[Controller], jax.Array], pop: Controller, fitness: jax.Array,

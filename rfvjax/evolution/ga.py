@@ -27,6 +27,7 @@ import jax.numpy as jnp
 
 from rfvjax.controller import Controller, ControllerSpec
 from rfvjax.evolution import operators as ops
+from rfvjax.ordered import fmean, fsum
 
 __all__ = ["GAConfig", "GAParams", "GAState", "default_params", "init", "ask", "tell", "revise"]
 
@@ -189,9 +190,11 @@ def tell(key, population: Controller, fitness: jax.Array, state: GAState, params
     finite = jnp.isfinite(fitness)
     metrics = {
         "best": fitness[i],
-        "mean": jnp.sum(jnp.where(finite, fitness, 0.0)) / jnp.maximum(jnp.sum(finite), 1),
+        # Fixed-order sums (rfvjax.ordered): a run's metrics must not depend on how many runs
+        # share its device.
+        "mean": fsum(jnp.where(finite, fitness, 0.0)) / jnp.maximum(jnp.sum(finite), 1),
         "best_ever": best_fitness,
-        "rules_mean": jnp.mean(jnp.sum(population.active, axis=1).astype(fitness.dtype)),
+        "rules_mean": fmean(jnp.sum(population.active, axis=1).astype(fitness.dtype)),
     }
     return state, metrics
 

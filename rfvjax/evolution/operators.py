@@ -18,6 +18,7 @@ import jax.numpy as jnp
 
 from rfvjax import delaunay
 from rfvjax.controller import Controller, ControllerSpec
+from rfvjax.ordered import matvec, vecmat
 
 __all__ = ["OperatorParams", "voronoi_crossover", "mutate", "add_site", "delete_site", "local_linear_model",
            "min_rules", "random_controller"]
@@ -80,8 +81,8 @@ def voronoi_crossover(key, p1: Controller, p2: Controller, spec: ControllerSpec)
     n = p1.sites.shape[1]
     w = jax.random.normal(kw, (n,), p1.sites.dtype)
     c = jax.random.uniform(kc, (n,), p1.sites.dtype)
-    side1 = (p1.sites - c) @ w > 0
-    side2 = (p2.sites - c) @ w > 0
+    side1 = matvec(p1.sites - c, w) > 0
+    side2 = matvec(p2.sites - c, w) > 0
     free1, free2 = _free(p1), _free(p2)
 
     def child(key, take1, take2, first):
@@ -124,10 +125,10 @@ def local_linear_model(ind: Controller, z: jax.Array) -> jax.Array:
 
     def out(I):
         mu = delaunay.weights(ss, st, I)
-        return mu @ (ind.coeffs[..., 0] + jnp.einsum("koj,j->ko", ind.coeffs[..., 1:], I))
+        return vecmat(mu, ind.coeffs[..., 0] + matvec(ind.coeffs[..., 1:], I))
 
     O, J = out(z), jax.jacfwd(out)(z)
-    return jnp.concatenate([(O - J @ z)[:, None], J], axis=1)
+    return jnp.concatenate([(O - matvec(J, z))[:, None], J], axis=1)
 
 
 def add_site(key, ind: Controller, spec: ControllerSpec) -> Controller:

@@ -100,8 +100,10 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
     sim = jax.jit(lambda c, y: plant.simulate(spec, c, y))
     yp, u, h, conv = (np.asarray(a) for a in sim(best, jnp.asarray(yr)))
     yp2, u2, h2, _ = (np.asarray(a) for a in sim(best, jnp.asarray(yr_held)))
-    rms_check = float(np.sqrt(np.mean((yr - yp) ** 2)))
-    rms_held = float(np.sqrt(np.mean((yr_held - yp2) ** 2)))
+    # The task's own fitness on the best alone: evaluations are batch-invariant (rfvjax.ordered),
+    # so this is the GA's figure bit for bit (the summary says whether it is).
+    rms_check = float(plant.rms(spec, best, jnp.asarray(yr)))
+    rms_held = float(plant.rms(spec, best, jnp.asarray(yr_held)))
 
     # Figures.
     curves = np.minimum.accumulate(np.asarray(hist["best"], np.float64), axis=1)  # best so far per run
@@ -148,6 +150,7 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
         "best_run": i,
         "best_rules": int(np.sum(np.asarray(best.active))),
         "best_rms_recomputed": rms_check,
+        "best_rms_recomputed_identical": rms_check == float(np.float32(best_fit[i])),
         "best_rms_held_out": rms_held,
         "held_out_reference": {k: list(v) for k, v in HELD_OUT.items()},
         "all_converged": bool(np.all(conv)),

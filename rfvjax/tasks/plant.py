@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
+from rfvjax.ordered import fmean
 
 __all__ = ["T", "BOUNDS", "CAPACITY", "MIN_RULES", "PAPER_TABLE1", "make_spec", "excitation", "reference",
            "plant_next", "simulate", "simulate_population", "rms", "population_rms", "paper_fitness"]
@@ -128,7 +129,7 @@ def simulate_population(spec: ControllerSpec, pop: Controller, yr: jax.Array, *,
 
 
 def _rms(yr, yp):
-    e = jnp.sqrt(jnp.mean((yr - yp) ** 2, axis=-1))
+    e = jnp.sqrt(fmean((yr - yp) ** 2))  # fixed order: the same bits in any batch (rfvjax.ordered)
     return jnp.where(jnp.isfinite(e), e, jnp.inf)
 
 
