@@ -23,7 +23,10 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
+from rfvjax import xla  # noqa: E402  (no backend yet)
+
+# The commands' settings (rfvjax.xla); RFVJAX_XLA_DEFAULTS=1 measures without the determinism flags.
+xla.configure(devices=os.cpu_count() or 1, deterministic=not os.environ.get("RFVJAX_XLA_DEFAULTS"))
 
 import argparse  # noqa: E402
 import time  # noqa: E402

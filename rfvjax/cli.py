@@ -124,11 +124,12 @@ def _khepera(args) -> int:
 
 def _use_all_cores() -> None:
     """One XLA host device per core, so batched runs are sharded over the cores (XLA:CPU runs
-    one program mostly on one core). XLA reads the flag when jax first creates its backend, so
-    this must run before any device is touched; a user's own XLA_FLAGS setting wins."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
+    one program mostly on one core), and the settings that make MJX batch-invariant
+    (:mod:`rfvjax.xla`). XLA reads them when jax first creates its backend, so this must run
+    before any device is touched; a user's own XLA_FLAGS settings win."""
+    from rfvjax import xla
+
+    xla.configure(devices=os.cpu_count() or 1)
 
 
 def _plant(args) -> int:

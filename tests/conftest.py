@@ -2,7 +2,9 @@
 
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+from rfvjax import xla  # noqa: E402  (imports jax, but creates no backend yet)
+
+xla.configure(devices=2)  # two host devices for the sharding tests, MJX batch-invariant
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rfvjax import xla
 from rfvjax.experiments._common import _atomic_write, _compile_clock, _savefig
 
 __all__ = ["run", "PAPER_TABLE2", "CONDITIONS", "lamp_flag", "semantics", "FULL", "REDUCED"]
@@ -178,15 +179,20 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         best[cond] = state.best
         curves[cond] = np.maximum.accumulate(np.asarray(hist["best"], np.float64), axis=1)
 
-    # The GA's figures come from evaluations in batches of the whole population. Float rounding
-    # there depends on the batch (its shape, and the lane through the compacted membership
-    # solves), and a robot grazing a wall turns a rounding difference into a bump or none, so a
-    # selected best can owe its fitness to luck. Re-evaluating each best alone (P = 1, one
-    # compiled program) gives the figure a user running that controller alone would see.
+    # The GA's figures come from evaluations in batches of the whole population. A robot grazing
+    # a wall turns a rounding difference into a bump or none, so if rounding depended on the
+    # batch a selected best could owe its fitness to luck. Evaluations are batch-invariant
+    # (rfvjax.ordered, rfvjax.xla), so each best re-evaluated alone (P = 1) must score exactly
+    # what the GA recorded: checked here, on every run, and reported.
     alone = jax.jit(fitness)
     for cond in conditions:
         fa = np.array([float(alone(jax.tree.map(lambda a: a[k:k + 1], best[cond]))[0]) for k in range(runs)])
-        res[cond].update({"fitness_alone": _stats(fa), "fitness_alone_per_run": fa.tolist()})
+        same = bool(np.array_equal(fa, np.asarray(res[cond]["fitness_per_run"], fa.dtype)))
+        res[cond].update({"fitness_alone": _stats(fa), "fitness_alone_per_run": fa.tolist(),
+                          "alone_equals_ga": same})
+        if not same:
+            print(f"warning: {CONDITIONS[cond]}: a best re-evaluated alone scores differently from the GA's record "
+                  f"(is XLA_FLAGS missing {' '.join(xla.DETERMINISTIC_FLAGS)}?)")
 
     # Every run's best controller on all eight scenarios for eval_steps steps, in one batch.
     pop = jax.tree.map(lambda *a: np.concatenate(a), *[best[c] for c in conditions])

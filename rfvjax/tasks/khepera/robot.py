@@ -36,6 +36,8 @@ import math
 
 import numpy as np
 
+from rfvjax.ordered import fmean, fsum
+
 __all__ = ["wall_boxes", "cast", "RADIUS", "WHEEL_BASE", "MAX_SPEED", "IR_RANGE", "LIGHT_RANGE", "LIGHT_HALF_ANGLE", "SENSORS",
            "SENSOR_POS", "SENSOR_DIR", "proximity", "light", "inputs", "INPUT_NAMES"]
 
@@ -74,17 +76,18 @@ def light(sensor_xy, sensor_dir, lamps, lamp_on, visible, xp=np):
       (..., S) light readings in [0, 1].
     """
     v = lamps[..., None, :, :] - sensor_xy[..., :, None, :]  # (..., S, N, 2)
-    dist = xp.sqrt(xp.sum(v * v, axis=-1))
-    cos = xp.sum(v * sensor_dir[..., :, None, :], axis=-1) / xp.maximum(dist, 1e-9)
+    # Fixed-order sums (rfvjax.ordered): a robot's readings must not depend on its batch.
+    dist = xp.sqrt(fsum(v * v, -1, xp))
+    cos = fsum(v * sensor_dir[..., :, None, :], -1, xp) / xp.maximum(dist, 1e-9)
     alpha = xp.arccos(xp.clip(cos, -1.0, 1.0))
     gain = xp.where(alpha < LIGHT_HALF_ANGLE, xp.cos(1.5 * alpha), 0.0) * xp.maximum(0.0, 1.0 - dist / LIGHT_RANGE)
-    return xp.clip(xp.sum(xp.where((lamp_on & visible)[..., None, :], gain, 0.0), axis=-1), 0.0, 1.0)
+    return xp.clip(fsum(xp.where((lamp_on & visible)[..., None, :], gain, 0.0), -1, xp), 0.0, 1.0)
 
 
 def inputs(prox, lum, xp=np):
     """The paper's five controller inputs [L, C, R, B, G] from (8,) proximity and light readings."""
-    pairs = prox.reshape(prox.shape[:-1] + (4, 2)).mean(-1)
-    return xp.concatenate([pairs, lum.mean(-1, keepdims=True)], axis=-1)
+    pairs = fmean(prox.reshape(prox.shape[:-1] + (4, 2)), -1, xp)
+    return xp.concatenate([pairs, fmean(lum, -1, xp)[..., None]], axis=-1)
 
 
 def wall_boxes(walls, thickness):

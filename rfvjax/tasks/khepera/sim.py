@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
+from rfvjax.ordered import fmean
 from rfvjax.tasks.khepera import mjcf, robot
 from rfvjax.tasks.khepera.scenario import _bilinear, stack_lamps
 
@@ -79,6 +80,9 @@ class World(NamedTuple):
     origin: jax.Array  # (E, 2) of the distance raster
     field: jax.Array  # (E, H, W) geodesic distance to the target, m
     max_distance: jax.Array  # (E,) normaliser of d(t), m
+    # (E,) its reciprocal, as data: d(t) is a multiplication by it. A division by a gathered
+    # max_distance was constant-folded into another operation for small batches only (other bits).
+    inv_max_distance: jax.Array
     site_ids: jax.Array  # (9,) int32: the robot's centre site, then sensor sites S0..S7
     boxes: tuple  # robot.wall_boxes of the shared walls: centres, axes, half sizes, each (W, 2)
 
@@ -102,6 +106,7 @@ class Evaluation(NamedTuple):
     trajectory: dict | None  # with record=True: arrays (P, E, T, ...), see :func:`evaluate`
 
 
+_PER_SCENARIO = ("start", "lamps", "lamp_on", "origin", "field", "max_distance", "inv_max_distance")  # World fields with an E axis
 _ROBOT_BODY = 1  # the robot is the first body after the world (checked in make_world)
 
 
@@ -138,7 +143,8 @@ def make_world(scenarios, dtype=jnp.float32, **mjcf_kw) -> World:
     f = lambda a: jnp.asarray(np.asarray(a), dtype)  # noqa: E731
     return World(mx=mx, start=f([sc.start for sc in scenarios]), lamps=f(lamps), lamp_on=jnp.asarray(on),
                  origin=f([o for o, _ in fields]), field=f([fl for _, fl in fields]),
-                 max_distance=f([sc.max_distance for sc in scenarios]), site_ids=jnp.asarray(_site_ids(m), jnp.int32),
+                 max_distance=f([sc.max_distance for sc in scenarios]),
+                 inv_max_distance=f([1.0 / sc.max_distance for sc in scenarios]), site_ids=jnp.asarray(_site_ids(m), jnp.int32),
                  boxes=tuple(f(a) for a in robot.wall_boxes(first.walls, first.wall_thickness)))
 
 
@@ -207,9 +213,9 @@ def _loop(world: World, config: TaskConfig, record: bool):
             key, k = jax.random.split(key)
             motors = jnp.clip(motors + config.motor_noise * jax.random.normal(k, (2,), motors.dtype), -1.0, 1.0)
         xy = env.d.qpos[:2]
-        v = jnp.clip(jnp.mean(motors), 0.0, 1.0)
+        v = jnp.clip(fmean(motors), 0.0, 1.0)
         a = jnp.max(env.prox)
-        dist = jnp.clip(_geodesic(world, env.sid, xy) / world.max_distance[env.sid], 0.0, 1.0)
+        dist = jnp.clip(_geodesic(world, env.sid, xy) * world.inv_max_distance[env.sid], 0.0, 1.0)
         acc = env.acc + jnp.where(env.alive, v * (1 - a) * (1 - dist), 0.0)
         ctrl = jnp.concatenate([motors * robot.MAX_SPEED, jnp.zeros((1,), motors.dtype)]).astype(env.d.ctrl.dtype)
         d = mjx.step(world.mx, env.d.replace(ctrl=ctrl))
@@ -221,12 +227,23 @@ def _loop(world: World, config: TaskConfig, record: bool):
     return observe, advance
 
 
-def _keys(key, n):
+def _scenario_keys(key, sid, E: int):
+    """Noise keys by scenario, not by slot: every robot on scenario ``e`` gets the same noise
+    (common random numbers), so a controller's noisy fitness depends on its task alone and
+    never on where it sits in the population."""
     if key is None:
         key = jax.random.key(0)
     elif not jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
         key = jax.random.wrap_key_data(key)
-    return jax.random.split(key, n)
+    return jax.random.split(key, E)[sid]
+
+
+def _twice(tree):
+    return jax.tree.map(lambda a: jnp.concatenate([a, a]), tree)
+
+
+def _first(tree):
+    return jax.tree.map(lambda a: a[:1], tree)
 
 
 def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskConfig = TaskConfig(),
@@ -245,9 +262,15 @@ def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskCo
     if config.noisy and key is None:
         raise ValueError("a TaskConfig with noise needs an explicit key")
     P, E = pop.sites.shape[0], world.start.shape[0]
+    if P * E == 1:
+        # XLA squeezes a batch of one robot away and compiles mjx.step for it with other
+        # kernels (other bits); a lone robot runs as two identical ones instead, so its fitness
+        # is the one it gets in any batch.
+        ev = evaluate(world, spec, _twice(pop), config, key, record=record)
+        return Evaluation(*(None if f is None else _first(f) for f in ev))
     rep = jax.tree.map(lambda a: jnp.repeat(a, E, axis=0), pop)
     sid = jnp.tile(jnp.arange(E, dtype=jnp.int32), P)
-    env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _keys(key, P * E))
+    env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(key, sid, E))
     observe, advance = _loop(world, config, record)
     if record:
         # Inputs are recorded from the observation the controller acts on.
@@ -263,7 +286,7 @@ def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskCo
         shape = lambda a: a.reshape((P, E) + a.shape[1:])  # noqa: E731
         traj = {"pose": shape(pose), "motors": shape(motors), "alive": shape(alive), "d": shape(dist),
                 "inputs": shape(inputs), "h": shape(hs)}
-    return Evaluation(per.mean(axis=1), per, ~envT.alive.reshape(P, E), traj)
+    return Evaluation(fmean(per, 1), per, ~envT.alive.reshape(P, E), traj)
 
 
 def fitness_fn(world: World, spec: ControllerSpec, config: TaskConfig = TaskConfig()):
@@ -306,7 +329,13 @@ def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(),
     ``motors``, ``alive``, ``d``, ``inputs``, ``memory``).
     """
     E = world.start.shape[0]
-    env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(jnp.arange(E, dtype=jnp.int32), _keys(key, E))
+    if E == 1:  # a batch of one robot compiles to other bits: run two (see evaluate)
+        mem = jax.tree.map(lambda a: jnp.concatenate([a, a]), memory0) if memory_per_scenario else memory0
+        doubled = world._replace(**{f: jnp.concatenate([getattr(world, f)] * 2) for f in _PER_SCENARIO})
+        fit, bumped, traj = run_policy(doubled, policy, mem, config, key, memory_per_scenario=memory_per_scenario)
+        return fit[:1], bumped[:1], _first(traj)
+    sid = jnp.arange(E, dtype=jnp.int32)
+    env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(key, sid, E))
     observe, advance = _loop(world, config, True)
     mem0 = memory0 if memory_per_scenario else jax.tree.map(lambda a: jnp.broadcast_to(a, (E,) + jnp.shape(a)),
                                                             memory0)

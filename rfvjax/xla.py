@@ -1,0 +1,58 @@
+"""The XLA:CPU settings rfvjax's commands run with: one host device per core, and the two
+settings that make code we do not own (MuJoCo MJX) give a lane the same bits in any batch.
+
+rfvjax's own code needs neither: it adds in a fixed order (:mod:`rfvjax.ordered`) and runs a
+lone lane as two, so a membership, a plant rollout or a GA step is bit-identical alone, in any
+slot of any batch and on any device count under jax's defaults. ``mjx.step`` is not: measured
+with jax/jaxlib 0.10.2 on an AVX-512 CPU (``benchmarks/RESULTS.md`` has the reproduction), a
+robot's positions after a few steps differ in the last bits between a batch of 64 and one of
+1,024, and between batches of 12 or 1 and one of 64, because
+
+* XLA hands large reductions to YNNPACK, whose order of addition follows the array's shape
+  (``--xla_cpu_experimental_ynn_fusion_type=`` keeps them in XLA's own loops), and
+* LLVM contracts ``a * b + c`` into a fused multiply-add in some loop bodies and not in others
+  (vector body against remainder, a squeezed batch of one), and a fused multiply-add rounds
+  once instead of twice (``--xla_cpu_max_isa=AVX`` leaves out the FMA instructions, so every
+  loop rounds the same way).
+
+XLA reads ``XLA_FLAGS`` once, when jax first creates its CPU backend, so :func:`configure` must
+run before any array exists; it leaves every flag a user has set alone. The cost of the two
+settings is measured in ``benchmarks/RESULTS.md``.
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["DETERMINISTIC_FLAGS", "configure", "is_deterministic"]
+
+DETERMINISTIC_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_max_isa=AVX")
+
+
+def _name(flag: str) -> str:
+    return flag.split("=", 1)[0].lstrip("-")
+
+
+def configure(devices: int | None = None, deterministic: bool = True) -> str:
+    """Adds rfvjax's settings to ``XLA_FLAGS`` (those the user has not set) and returns it.
+
+    Args:
+      devices: host devices to force (``--xla_force_host_platform_device_count``); None: leave
+        the device count alone.
+      deterministic: add :data:`DETERMINISTIC_FLAGS`.
+    """
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    present = {_name(f) for f in flags}
+    wanted = list(DETERMINISTIC_FLAGS) if deterministic else []
+    if devices is not None:
+        wanted.append(f"--xla_force_host_platform_device_count={int(devices)}")
+    flags += [f for f in wanted if _name(f) not in present]
+    os.environ["XLA_FLAGS"] = " ".join(flags)
+    return os.environ["XLA_FLAGS"]
+
+
+def is_deterministic() -> bool:
+    """Whether ``XLA_FLAGS`` holds :data:`DETERMINISTIC_FLAGS` (they act only if it did before jax
+    created its backend)."""
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    return all(f in flags for f in DETERMINISTIC_FLAGS)
