@@ -105,12 +105,15 @@ def make_refine(fitness_fn: Callable, config: GAConfig, ft: FinetuneConfig, runs
     """A jitted function applying :func:`~rfvjax.evolution.finetune.finetune` to the carry's
     populations (per run, sharded like :func:`make_chunk`); returns (carry, gain per run)."""
 
-    def local(state):
-        if state.fitness.shape[0] == 1:  # one run on a device: as two, like make_chunk's
-            new, gain = local(jax.tree.map(lambda a: jnp.concatenate([a, a]), state))
-            return jax.tree.map(lambda a: a[:1], new), gain[:1]
+    def runs_block(state):
         pop, fit, gain = finetune(fitness_fn, state.population, state.fitness, ft, config.maximize)
         return jax.vmap(lambda s, p, f: revise(s, p, f, config))(state, pop, fit), gain
+
+    def local(state):
+        if state.fitness.shape[0] == 1:  # one run on a device: as two, like make_chunk's
+            new, gain = runs_block(jax.tree.map(lambda a: jnp.concatenate([a, a]), state))
+            return jax.tree.map(lambda a: a[:1], new), gain[:1]
+        return runs_block(state)
 
     if runs:
         local = _per_device(local, devices)
