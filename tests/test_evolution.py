@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from rfvjax import ControllerSpec, delaunay
+from rfvjax import ControllerSpec, delaunay, ordered
 from rfvjax.controller import Controller
 from rfvjax.evolution import GAConfig, checkpoint, default_params, evolve, init, operators as ops
 
@@ -124,7 +124,8 @@ def _static_output(ind, xs):
 
 
 def fitness1(pop):
-    return jax.vmap(lambda ind: jnp.sqrt(jnp.mean((_static_output(ind, XS1)[:, 0] - TARGET1) ** 2)))(pop)
+    # Fixed-order mean (rfvjax.ordered): a fitness of its own must add in a fixed order to be batch-invariant.
+    return jax.vmap(lambda ind: jnp.sqrt(ordered.fmean((_static_output(ind, XS1)[:, 0] - TARGET1) ** 2)))(pop)
 
 
 def test_ga_fits_piecewise_linear_function():
