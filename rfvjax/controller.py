@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax import delaunay
-from rfvjax.ordered import matvec, vecmat
+from rfvjax.ordered import first, matvec, twice, vecmat
 
 __all__ = ["ControllerSpec", "Controller", "InferenceState", "prepare", "init_state", "step", "refresh", "closed_loop", "population_closed_loop", "rollout",
            "empty", "normalize_inputs"]
@@ -193,11 +193,8 @@ def population_closed_loop(spec: ControllerSpec, pop: Controller, observe, advan
         # XLA squeezes a batch of one away and fuses the loop differently, and fused multiply-
         # adds then round differently: a lone controller runs as two identical ones, so that
         # its results are bit for bit those it gets in any batch.
-        two = lambda tree: jax.tree.map(lambda a: jnp.concatenate([a, a]), tree)  # noqa: E731
-        h0 = None if h0 is None else jnp.broadcast_to(jnp.asarray(h0, dt), (1, spec.n_internal))
-        out = population_closed_loop(spec, two(pop), observe, advance, two(env0), T, None if h0 is None else two(h0),
-                                     compact=compact)
-        return jax.tree.map(lambda a: a[:1], out)
+        h0 = None if h0 is None else twice(jnp.broadcast_to(jnp.asarray(h0, dt), (1, spec.n_internal)))
+        return first(population_closed_loop(spec, twice(pop), observe, advance, twice(env0), T, h0, compact=compact))
     ss = jax.vmap(lambda c: prepare(spec, c))(pop)
     G = jax.vmap(delaunay.grouped)(ss, pop.coeffs)
     obs = jax.vmap(lambda env: jnp.asarray(observe(env), dt))

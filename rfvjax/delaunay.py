@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfvjax.ordered import fsum, matmul, matvec, vecmat
+from rfvjax.ordered import first, fsum, matmul, matvec, twice, vecmat
 
 __all__ = [
     "SiteSet",
@@ -464,6 +464,29 @@ def grouped(ss: SiteSet, values: jax.Array) -> jax.Array:
     return fsum(to_rep * values[None], 1)
 
 
+def _take(tree, idx):
+    return jax.tree.map(lambda a: a[idx], tree)
+
+
+def _compact_round(tree, todo, M: int, run):
+    """``run(lanes, idx)`` on a batch of M lanes, the unfinished (``todo``) ones first, scattered
+    back. Lanes pulled in only to fill the batch are finished, so ``run`` leaves them as they are
+    (a resumable solver's loop does not start for them)."""
+    idx = jnp.argsort(~todo)[:M]  # stable: unfinished lanes in order
+    return jax.tree.map(lambda a, b: a.at[idx].set(b), tree, run(_take(tree, idx), idx))
+
+
+def _finish_lanes(tree, todo, M: int, many: int, run):
+    """Runs every unfinished lane (``todo(tree)``) to the end, M lanes per round; when more than
+    ``many`` rounds would be needed, all lanes at once (``run(tree, None)``): finishing them M at
+    a time would serialise the batch. Each lane's result is the same either way."""
+
+    def rounds():
+        return jax.lax.while_loop(lambda t: jnp.any(todo(t)), lambda t: _compact_round(t, todo(t), M, run), tree)
+
+    return jax.lax.cond(jnp.sum(todo(tree)) > many * M, lambda: run(tree, None), rounds)
+
+
 def solve_dual_batch(ss: SiteSet, st: LPState, x: jax.Array, first_cap: int = 0,
                      stages: tuple = ((2, 1), (4, 2), (8, 3), (16, 4)), last: int = 32) -> LPState:
     """:func:`solve_dual` for a batch (leading axis B of ss, st, x), without lock-step waste.
@@ -485,35 +508,24 @@ def solve_dual_batch(ss: SiteSet, st: LPState, x: jax.Array, first_cap: int = 0,
     stage finishes a lane, and hence the batch around it, changes nothing.
     """
     B = x.shape[0]
-    take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
-    put = lambda tree, i, sub: jax.tree.map(lambda a, b: a.at[i].set(b), tree, sub)  # noqa: E731
-    run = jax.vmap(lambda s, c, q, lim: _dual_run(s, c, q, lim))
 
     def todo(c):
         return c.go & (c.st.pivots < _MAX_DUAL_PIVOTS)
 
-    def stage(c, M, cap):
-        idx = jnp.argsort(~todo(c))[:M]  # unfinished lanes first (stable)
-        sub = take(c, idx)
-        # Lanes pulled in only to fill the batch are finished: their loop does not run.
-        limit = jnp.minimum(sub.st.pivots + cap, _MAX_DUAL_PIVOTS)
-        return put(c, idx, run(take(ss, idx), sub, x[idx], limit))
+    def run_for(cap):
+        def run(c, idx):
+            s, q = (ss, x) if idx is None else (_take(ss, idx), x[idx])
+            return jax.vmap(_dual_run)(s, c, q, jnp.minimum(c.st.pivots + cap, _MAX_DUAL_PIVOTS))
+
+        return run
 
     c = jax.vmap(_dual_start)(ss, st, x)
-    c = run(ss, c, x, jnp.full((B,), first_cap, jnp.int32))
+    c = run_for(first_cap)(c, None)
     for div, cap in stages:
-        c = stage(c, max(1, B // div), cap)
-    M = max(1, B // last)
-
-    def few_left():
-        return jax.lax.while_loop(lambda c: jnp.any(todo(c)), lambda c: stage(c, M, _MAX_DUAL_PIVOTS), c)
-
-    def many_left():
-        # Wild batches (diverging loops, random initial populations) can leave far more than M
-        # lanes: finishing them M at a time would serialise the batch, so all go at once.
-        return run(ss, c, x, jnp.full((B,), _MAX_DUAL_PIVOTS, jnp.int32))
-
-    c = jax.lax.cond(jnp.sum(todo(c)) > 4 * M, many_left, few_left)
+        c = _compact_round(c, todo(c), max(1, B // div), run_for(cap))
+    # Wild batches (diverging loops, random initial populations) can leave far more than
+    # B // last lanes: beyond four rounds' worth, all go at once.
+    c = _finish_lanes(c, todo, max(1, B // last), 4, run_for(_MAX_DUAL_PIVOTS))
     return jax.vmap(_dual_result)(ss, c)
 
 
@@ -657,21 +669,12 @@ def _solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 
     tab, start = jax.vmap(lambda q: _tableau_start(ss, anchors, q))(qs)
     tab = jax.vmap(lambda t: _tableau_run(ss, t, first_cap))(tab)
     feas_tol = _tols(ss.A.dtype)[0]
-    run = jax.vmap(lambda t: _tableau_run(ss, t, _MAX_DUAL_PIVOTS))
 
     def todo(tab):
         return jnp.any(tab.xB < -feas_tol, axis=1) & (tab.pivots < _MAX_DUAL_PIVOTS)
 
-    M = max(1, Q // 4)
-
-    def rounds():
-        def one_round(tab):
-            idx = jnp.argsort(~todo(tab))[:M]  # unfinished lanes first; finished ones do not move
-            return jax.tree.map(lambda a, r: a.at[idx].set(r), tab, run(jax.tree.map(lambda a: a[idx], tab)))
-
-        return jax.lax.while_loop(lambda t: jnp.any(todo(t)), one_round, tab)
-
-    tab = jax.lax.cond(jnp.sum(todo(tab)) > 2 * M, lambda: run(tab), rounds)
+    run = lambda tab, idx: jax.vmap(lambda t: _tableau_run(ss, t, _MAX_DUAL_PIVOTS))(tab)  # noqa: E731
+    tab = _finish_lanes(tab, todo, max(1, Q // 4), 2, run)
     st = jax.vmap(lambda t, s0, q: _tableau_finish(ss, t, s0, q))(tab, start, qs)
     # Chunk-level branch: the fallback's set-up is only paid by chunks that need it.
     fallback = jax.vmap(lambda s, q: _primal_fallback(ss, s, q))
@@ -704,9 +707,8 @@ def _membership_info(sites, active, x, chunk):
         # A batch of one is squeezed away and compiled with other fusions (fused multiply-adds
         # round differently): a lone query is solved as two, so that it gets the bits it gets
         # in any batch.
-        mu, info = _membership_info(sites, active, jnp.concatenate([flat, flat]), chunk)
-        K = sites.shape[0]
-        return mu[:1].reshape(batch + (K,)), Info(info.converged[:1].reshape(batch), info.pivots[:1].reshape(batch))
+        mu, info = first(_membership_info(sites, active, twice(flat), chunk))
+        return mu.reshape(batch + mu.shape[1:]), Info(info.converged.reshape(batch), info.pivots.reshape(batch))
     ss = build(sites, active)
     anchors = build_anchors(ss, sites, active)
     if Q > chunk:

@@ -16,15 +16,19 @@ here is written as elementwise adds of slices in a fixed pairwise order: one lan
 the same bits alone, in any slot of any batch and on any number of devices (on one machine,
 instruction set and jax build). The pairwise order also keeps rounding errors ``O(log n)``.
 
+A batch of one is the other trap: XLA squeezes it away and compiles other fusions, so a lone
+lane is run as two identical ones (:func:`twice`, then :func:`first`).
+
 The functions take an ``xp`` namespace (``jax.numpy`` or ``numpy``) so that the NumPy
 references of the tasks can add in the same order.
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
-__all__ = ["fsum", "fmean", "fdot", "matvec", "vecmat", "matmul"]
+__all__ = ["fsum", "fmean", "matvec", "vecmat", "matmul", "twice", "first"]
 
 
 def fsum(x, axis: int = -1, xp=jnp):
@@ -47,11 +51,6 @@ def fmean(x, axis: int = -1, xp=jnp):
     return fsum(x, axis, xp) / x.shape[axis]
 
 
-def fdot(a, b, xp=jnp):
-    """Inner product over the last axis (broadcasting the others)."""
-    return fsum(a * b, -1, xp)
-
-
 def matvec(M, v, xp=jnp):
     """``M @ v`` for M (..., r, c) and v (..., c)."""
     return fsum(M * v[..., None, :], -1, xp)
@@ -65,3 +64,13 @@ def vecmat(v, M, xp=jnp):
 def matmul(A, B, xp=jnp):
     """``A @ B`` for A (r, k) and B (k, c) (leading batch axes allowed on both)."""
     return fsum(A[..., :, :, None] * B[..., None, :, :], -2, xp)
+
+
+def twice(tree):
+    """Every leaf's leading axis doubled (the batch followed by itself): a lone lane run as two."""
+    return jax.tree.map(lambda a: jnp.concatenate([a, a]), tree)
+
+
+def first(tree):
+    """Every leaf's first entry along the leading axis, kept as a batch of one."""
+    return jax.tree.map(lambda a: a[:1], tree)

@@ -26,7 +26,6 @@ def test_products_match_numpy_and_the_order_is_pairwise():
         np.testing.assert_allclose(ordered.matmul(jnp.asarray(A), jnp.asarray(B)), A @ B, rtol=1e-12)
         np.testing.assert_allclose(ordered.matvec(jnp.asarray(A), jnp.asarray(v)), A @ v, rtol=1e-12)
         np.testing.assert_allclose(ordered.vecmat(jnp.asarray(v), jnp.asarray(B)), v @ B, rtol=1e-12)
-        np.testing.assert_allclose(ordered.fdot(jnp.asarray(v), jnp.asarray(v)), v @ v, rtol=1e-12)
     assert ordered.fsum(np.zeros((0, 2)), 0, np).shape == (2,)
     # The order is fixed: (x0 + x1) + x2 for three terms, visible in float32 rounding.
     x = np.array([1.0, 1e8, -1e8], np.float32)

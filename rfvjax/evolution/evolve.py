@@ -16,6 +16,7 @@ from rfvjax.controller import Controller
 from rfvjax.evolution import checkpoint as ckpt
 from rfvjax.evolution.finetune import FinetuneConfig, finetune
 from rfvjax.evolution.ga import GAConfig, GAParams, GAState, ask, default_params, init, revise, tell
+from rfvjax.ordered import first, twice
 
 __all__ = ["evolve", "make_chunk", "make_refine"]
 
@@ -85,10 +86,8 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
             # other fusions (fused multiply-adds round differently) than for a block of several
             # runs. The run goes through as two identical ones, evaluated once, so results do not
             # depend on the device count.
-            two = jax.tree.map(lambda a: jnp.concatenate([a, a]), carry)
-            two, metrics = jax.lax.scan(functools.partial(one_gen, real=1), two, None, length=length)
-            out = two, jax.tree.map(lambda m: jnp.moveaxis(m, 0, -1), metrics)
-            return jax.tree.map(lambda a: a[:1], out)
+            two, metrics = jax.lax.scan(functools.partial(one_gen, real=1), twice(carry), None, length=length)
+            return first((two, jax.tree.map(lambda m: jnp.moveaxis(m, 0, -1), metrics)))
         carry, metrics = jax.lax.scan(one_gen, carry, None, length=length)
         return carry, jax.tree.map(lambda m: jnp.moveaxis(m, 0, -1), metrics) if runs else metrics
 
@@ -111,8 +110,7 @@ def make_refine(fitness_fn: Callable, config: GAConfig, ft: FinetuneConfig, runs
 
     def local(state):
         if state.fitness.shape[0] == 1:  # one run on a device: as two, like make_chunk's
-            new, gain = runs_block(jax.tree.map(lambda a: jnp.concatenate([a, a]), state))
-            return jax.tree.map(lambda a: a[:1], new), gain[:1]
+            return first(runs_block(twice(state)))
         return runs_block(state)
 
     if runs:

@@ -55,7 +55,7 @@ def _clip_by_norm(max_norm: float):
         del params
         leaves = jax.tree.leaves(updates)
         norm = jnp.sqrt(fsum(jnp.concatenate([jnp.ravel(g * g) for g in leaves])))
-        scale = jnp.where(norm < max_norm, 1.0, max_norm / jnp.where(norm < max_norm, 1.0, norm))
+        scale = max_norm / jnp.maximum(norm, max_norm)  # exactly 1 below the clip
         return jax.tree.map(lambda g: g * scale.astype(g.dtype), updates)
 
     return optax.stateless(clip)

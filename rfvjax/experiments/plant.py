@@ -100,10 +100,11 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
     sim = jax.jit(lambda c, y: plant.simulate(spec, c, y))
     yp, u, h, conv = (np.asarray(a) for a in sim(best, jnp.asarray(yr)))
     yp2, u2, h2, _ = (np.asarray(a) for a in sim(best, jnp.asarray(yr_held)))
-    # The task's own fitness on the best alone: evaluations are batch-invariant (rfvjax.ordered),
-    # so this is the GA's figure bit for bit (the summary says whether it is).
-    rms_check = float(plant.rms(spec, best, jnp.asarray(yr)))
-    rms_held = float(plant.rms(spec, best, jnp.asarray(yr_held)))
+    # The task's own fitness of the best's rollouts alone: evaluations are batch-invariant
+    # (rfvjax.ordered), so this is the GA's figure bit for bit (the summary says whether it is).
+    err = jax.jit(plant.tracking_rms)
+    rms_check = float(err(jnp.asarray(yr, yp.dtype), jnp.asarray(yp)))
+    rms_held = float(err(jnp.asarray(yr_held, yp2.dtype), jnp.asarray(yp2)))
 
     # Figures.
     curves = np.minimum.accumulate(np.asarray(hist["best"], np.float64), axis=1)  # best so far per run

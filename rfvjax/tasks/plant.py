@@ -42,7 +42,7 @@ from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
 from rfvjax.ordered import fmean
 
 __all__ = ["T", "BOUNDS", "CAPACITY", "MIN_RULES", "PAPER_TABLE1", "make_spec", "excitation", "reference",
-           "plant_next", "simulate", "simulate_population", "rms", "population_rms", "paper_fitness"]
+           "plant_next", "simulate", "simulate_population", "rms", "tracking_rms", "population_rms", "paper_fitness"]
 
 T = 250  # control steps
 BOUNDS = (-2.5, 2.5)  # normalisation range of both controller inputs
@@ -128,7 +128,8 @@ def simulate_population(spec: ControllerSpec, pop: Controller, yr: jax.Array, *,
     return yp, u, hs[..., 0], conv
 
 
-def _rms(yr, yp):
+def tracking_rms(yr, yp):
+    """The fitness from a rollout's outputs: RMS of yr - yp over the last axis, +inf if not finite."""
     e = jnp.sqrt(fmean((yr - yp) ** 2))  # fixed order: the same bits in any batch (rfvjax.ordered)
     return jnp.where(jnp.isfinite(e), e, jnp.inf)
 
@@ -137,7 +138,7 @@ def _rms(yr, yp):
 def rms(spec: ControllerSpec, ctrl: Controller, yr: jax.Array) -> jax.Array:
     """The fitness: RMS tracking error over the horizon (+inf when the loop overflowed)."""
     yp = simulate(spec, ctrl, yr)[0]
-    return _rms(jnp.asarray(yr, yp.dtype), yp)
+    return tracking_rms(jnp.asarray(yr, yp.dtype), yp)
 
 
 def population_rms(spec: ControllerSpec, yr: jax.Array):
@@ -146,7 +147,7 @@ def population_rms(spec: ControllerSpec, yr: jax.Array):
 
     def fitness(pop):
         yp = simulate_population(spec, pop, yr)[0]
-        return _rms(yr.astype(yp.dtype), yp)
+        return tracking_rms(yr.astype(yp.dtype), yp)
 
     return fitness
 

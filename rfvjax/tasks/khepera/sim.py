@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
+from rfvjax import ordered
 from rfvjax.ordered import fmean
 from rfvjax.tasks.khepera import mjcf, robot
 from rfvjax.tasks.khepera.scenario import _bilinear, stack_lamps
@@ -238,14 +239,6 @@ def _scenario_keys(key, sid, E: int):
     return jax.random.split(key, E)[sid]
 
 
-def _twice(tree):
-    return jax.tree.map(lambda a: jnp.concatenate([a, a]), tree)
-
-
-def _first(tree):
-    return jax.tree.map(lambda a: a[:1], tree)
-
-
 def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskConfig = TaskConfig(),
              key: jax.Array | None = None, *, record: bool = False) -> Evaluation:
     """Runs every controller of ``pop`` (leading axis P) on every scenario of ``world``.
@@ -266,8 +259,7 @@ def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskCo
         # XLA squeezes a batch of one robot away and compiles mjx.step for it with other
         # kernels (other bits); a lone robot runs as two identical ones instead, so its fitness
         # is the one it gets in any batch.
-        ev = evaluate(world, spec, _twice(pop), config, key, record=record)
-        return Evaluation(*(None if f is None else _first(f) for f in ev))
+        return ordered.first(evaluate(world, spec, ordered.twice(pop), config, key, record=record))
     rep = jax.tree.map(lambda a: jnp.repeat(a, E, axis=0), pop)
     sid = jnp.tile(jnp.arange(E, dtype=jnp.int32), P)
     env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(key, sid, E))
@@ -330,10 +322,9 @@ def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(),
     """
     E = world.start.shape[0]
     if E == 1:  # a batch of one robot compiles to other bits: run two (see evaluate)
-        mem = jax.tree.map(lambda a: jnp.concatenate([a, a]), memory0) if memory_per_scenario else memory0
-        doubled = world._replace(**{f: jnp.concatenate([getattr(world, f)] * 2) for f in _PER_SCENARIO})
-        fit, bumped, traj = run_policy(doubled, policy, mem, config, key, memory_per_scenario=memory_per_scenario)
-        return fit[:1], bumped[:1], _first(traj)
+        mem = ordered.twice(memory0) if memory_per_scenario else memory0
+        doubled = world._replace(**ordered.twice({f: getattr(world, f) for f in _PER_SCENARIO}))
+        return ordered.first(run_policy(doubled, policy, mem, config, key, memory_per_scenario=memory_per_scenario))
     sid = jnp.arange(E, dtype=jnp.int32)
     env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(key, sid, E))
     observe, advance = _loop(world, config, True)
