@@ -1,11 +1,10 @@
 """Shared fixtures. Compiled functions are module-level so every test reuses one compilation."""
 
-import os
-
 from rfvjax import xla  # noqa: E402  (imports jax, but creates no backend yet)
 
 xla.configure(devices=2)  # two host devices for the sharding tests, MJX batch-invariant
 
+import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 # The trusted reference, shared with the benchmark baseline: (mu, scipy simplex id).
@@ -15,3 +14,25 @@ from benchmarks.bench_membership import scipy_membership_and_simplex as scipy_me
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+def assert_same_bits(a, b):
+    """Two pytrees (GA states, history dicts) with the same structure and every leaf equal, bit for bit."""
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def assert_batch_invariant(f, pop, sizes=(1, 3, 16)):
+    """``f`` (population -> one value per individual) gives every individual the same bits when
+    the population is permuted and when it is evaluated in sub-batches of each size; returns
+    ``f(pop)``."""
+    full = np.asarray(f(pop))
+    n = len(full)
+    take = lambda idx: jax.tree.map(lambda a: a[idx], pop)  # noqa: E731
+    perm = np.random.default_rng(1).permutation(n)
+    np.testing.assert_array_equal(np.asarray(f(take(perm))), full[perm])
+    for b in sizes:
+        got = np.concatenate([np.asarray(f(take(slice(i, i + b)))) for i in range(0, n - n % b, b)])
+        np.testing.assert_array_equal(got, full[:len(got)], err_msg=f"sub-batches of {b}")
+    return full

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from conftest import assert_same_bits
 from rfvjax import ControllerSpec, delaunay, ordered
 from rfvjax.controller import Controller
 from rfvjax.evolution import GAConfig, checkpoint, default_params, evolve, init, operators as ops
@@ -171,10 +172,7 @@ def test_batched_runs_sharded_equal_unsharded():
     assert len(s1.population.sites.sharding.device_set) == 2  # really spread over both devices
     # One run per device (padded to two inside, rfvjax.ordered) against two runs on one device:
     # the same bits, states and histories alike.
-    for x, y in zip(jax.tree.leaves(s1), jax.tree.leaves(s2)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    for k in h1:
-        np.testing.assert_array_equal(h1[k], h2[k])
+    assert_same_bits((s1, h1), (s2, h2))
     assert not np.array_equal(np.asarray(s1.population.sites[0]), np.asarray(s1.population.sites[1]))
 
 

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from conftest import assert_batch_invariant, assert_same_bits
 from rfvjax import xla
 from rfvjax.evolution import GAConfig, evolve
 from rfvjax.tasks.khepera import scenario as S, sim
@@ -35,23 +36,15 @@ def test_settings_are_in_force():
 def test_evolve_sharded_equals_one_device_bit_for_bit():
     (s1, h1), (s2, h2) = _evolved()
     assert len(s1.population.sites.sharding.device_set) == 2
-    for x, y in zip(jax.tree.leaves(s1), jax.tree.leaves(s2)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    for k in h1:
-        np.testing.assert_array_equal(h1[k], h2[k])
+    assert_same_bits((s1, h1), (s2, h2))
 
 
 def test_fitness_is_the_same_alone_in_any_slot_and_any_batch():
     (state, _), _ = _evolved()
     flat = jax.tree.map(lambda a: jnp.asarray(a).reshape((-1,) + a.shape[2:]), state.population)  # 12 evolved
     pop = jax.tree.map(lambda a: a[np.random.default_rng(0).permutation(np.arange(32) % 12)], flat)  # 32 slots
-    full = np.asarray(_fit(pop))
+    full = assert_batch_invariant(_fit, pop, sizes=(1, 3, 16))
     assert np.unique(full).size > 4
-    perm = np.random.default_rng(1).permutation(32)
-    np.testing.assert_array_equal(np.asarray(_fit(jax.tree.map(lambda a: a[perm], pop))), full[perm])
-    for b in (1, 3, 16):
-        got = np.concatenate([np.asarray(_fit(jax.tree.map(lambda a: a[i:i + b], pop))) for i in range(0, 32 - 32 % b, b)])
-        np.testing.assert_array_equal(got, full[:len(got)], err_msg=f"sub-batches of {b}")
 
 
 def test_noise_follows_the_scenario_not_the_slot():

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from benchmarks.bench_plant import python_closed_loop
+from conftest import assert_batch_invariant, assert_same_bits
 from rfvjax import cli, rules
 from rfvjax.controller import Controller
 from rfvjax.evolution import FinetuneConfig, GAConfig, evolve, finetune
@@ -164,25 +165,15 @@ def test_evolve_sharded_over_two_devices_equals_one_device_bit_for_bit():
     assert jax.device_count() == 2  # conftest forces two host devices
     _, ((s1, h1), (s2, h2)) = _evolved()
     assert len(s1.population.sites.sharding.device_set) == 2  # really one run per device
-    for x, y in zip(jax.tree.leaves(s1), jax.tree.leaves(s2)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    assert h1.keys() == h2.keys()
-    for k in h1:
-        np.testing.assert_array_equal(h1[k], h2[k])
+    assert_same_bits((s1, h1), (s2, h2))
     assert not np.array_equal(h1["best"][0], h1["best"][1])  # two different runs
 
 
 def test_fitness_of_evolved_controllers_does_not_depend_on_the_batch():
     fit, ((state, _), _) = _evolved()
     pop = jax.tree.map(lambda a: jnp.asarray(a).reshape((-1,) + a.shape[2:]), state.population)  # 32 individuals
-    f = jax.jit(fit)
-    full = np.asarray(f(pop))
+    full = assert_batch_invariant(jax.jit(fit), pop, sizes=(1, 3, 16))
     assert np.isfinite(full).all() and np.unique(full).size > 8  # varied, evolved controllers
-    perm = np.random.default_rng(0).permutation(32)
-    np.testing.assert_array_equal(np.asarray(f(jax.tree.map(lambda a: a[perm], pop))), full[perm])
-    for b in (1, 3, 16):
-        got = np.concatenate([np.asarray(f(jax.tree.map(lambda a: a[i:i + b], pop))) for i in range(0, 32 - 32 % b, b)])
-        np.testing.assert_array_equal(got, full[:len(got)], err_msg=f"sub-batches of {b}")
     # The single-controller entry point agrees too.
     one = jax.tree.map(lambda a: a[5], pop)
     assert float(plant.rms(SPEC, one, plant.reference()[:60])) == full[5]
