@@ -16,8 +16,8 @@ robot's positions after a few steps differ in the last bits between a batch of 6
   loop rounds the same way).
 
 XLA reads ``XLA_FLAGS`` once, when jax first creates its CPU backend, so :func:`configure` must
-run before any array exists; it leaves every flag a user has set alone. The cost of the two
-settings is measured in ``benchmarks/RESULTS.md``.
+run before any array exists; it leaves every flag a user has set alone. What the settings cost
+(and what the fixed-order sums cost) is in ``benchmarks/RESULTS.md``.
 """
 
 from __future__ import annotations
