@@ -3,7 +3,8 @@ settings that make code we do not own (MuJoCo MJX) give a lane the same bits in 
 
 rfvjax's own code needs neither: it adds in a fixed order (:mod:`rfvjax.ordered`) and runs a
 lone lane as two, so a membership, a plant rollout or a GA step is bit-identical alone, in any
-slot of any batch and on any device count under jax's defaults. ``mjx.step`` is not: measured
+slot of any batch and on any device count under jax's defaults (under these settings it fuses
+the terms of its small products, which compiles faster and gives the same bits). ``mjx.step`` is not: measured
 with jax/jaxlib 0.10.2 on an AVX-512 CPU (``benchmarks/RESULTS.md`` has the reproduction), a
 robot's positions after a few steps differ in the last bits between a batch of 64 and one of
 1,024, and between batches of 12 or 1 and one of 64, because
@@ -23,6 +24,7 @@ run before any array exists; it leaves every flag a user has set alone. What the
 from __future__ import annotations
 
 import os
+import warnings
 
 __all__ = ["DETERMINISTIC_FLAGS", "configure", "is_deterministic"]
 
@@ -46,13 +48,33 @@ def configure(devices: int | None = None, deterministic: bool = True) -> str:
     wanted = list(DETERMINISTIC_FLAGS) if deterministic else []
     if devices is not None:
         wanted.append(f"--xla_force_host_platform_device_count={int(devices)}")
-    flags += [f for f in wanted if _name(f) not in present]
-    os.environ["XLA_FLAGS"] = " ".join(flags)
+    added = [f for f in wanted if _name(f) not in present]
+    if added and _backend_started():
+        global _LATE
+        _LATE = True
+        warnings.warn(f"jax has already created its backend, so {' '.join(added)} take effect only in a new "
+                      "process: call rfvjax.xla.configure() before anything touches jax arrays", stacklevel=2)
+    os.environ["XLA_FLAGS"] = " ".join(flags + added)
     return os.environ["XLA_FLAGS"]
 
 
+# Set when configure() added flags after jax had created its backend, where they do nothing.
+_LATE = False
+
+
+def _backend_started() -> bool:
+    import sys
+
+    if "jax" not in sys.modules:
+        return False
+    from jax._src import xla_bridge  # no public query; guarded so that a jax without it still works
+
+    return bool(getattr(xla_bridge, "backends_are_initialized", lambda: False)())
+
+
 def is_deterministic() -> bool:
-    """Whether ``XLA_FLAGS`` holds :data:`DETERMINISTIC_FLAGS` (they act only if it did before jax
-    created its backend)."""
+    """Whether ``XLA_FLAGS`` holds :data:`DETERMINISTIC_FLAGS`, and :func:`configure` did not add
+    them too late (they act only if present when jax created its backend; setting
+    ``os.environ`` by hand after that is not detected)."""
     flags = os.environ.get("XLA_FLAGS", "").split()
-    return all(f in flags for f in DETERMINISTIC_FLAGS)
+    return not _LATE and all(f in flags for f in DETERMINISTIC_FLAGS)
