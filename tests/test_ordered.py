@@ -32,10 +32,14 @@ def test_products_match_numpy_and_the_order_is_pairwise():
     assert float(ordered.fsum(jnp.asarray(x))) == float((x[0] + x[1]) + x[2]) == 0.0
 
 
+@pytest.mark.parametrize("fused", [True, False], ids=["fused-terms", "whole-products"])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64], ids=["float32", "float64"])
-def test_a_lane_gets_the_same_bits_in_any_batch(dtype):
+def test_a_lane_gets_the_same_bits_in_any_batch(dtype, fused, monkeypatch):
     # (40, 3) per lane: jnp.sum over the last axis of exactly this shape gives other bits in a
     # batch of 64 than in a batch of 3 on XLA:CPU (YNNPACK reductions), the case that started it.
+    # The tests run under rfvjax.xla's flags, which fuse the terms of products; the other form is
+    # what a process without the flags runs.
+    monkeypatch.setattr(ordered, "_fused", lambda xp: fused and xp is jnp)
     with jax.enable_x64(dtype == jnp.float64):
         rng = np.random.default_rng(1)
         u = jnp.asarray(rng.uniform(-0.5, 0.5, (64, 40, 3)), dtype)
@@ -47,3 +51,21 @@ def test_a_lane_gets_the_same_bits_in_any_batch(dtype):
             for k, ref in enumerate(full):
                 got = np.concatenate([p[k] for p in parts])
                 np.testing.assert_array_equal(got, ref[:len(got)])
+
+
+def test_fused_terms_give_the_bits_of_whole_products(monkeypatch):
+    # Same pairwise order either way, and no FMA under the flags: identical bits, not just close.
+    rng = np.random.default_rng(2)
+    A, B, v = (jnp.asarray(rng.normal(size=s), jnp.float32) for s in ((6, 3, 7), (6, 7, 39), (6, 7)))
+    x = jnp.asarray(rng.normal(size=(6, 33, 5)), jnp.float32)  # 33 terms: one vectorised level first
+
+    def all_of():
+        return jax.tree.map(np.asarray, jax.jit(jax.vmap(lambda a, b, w, y: (
+            ordered.matmul(a, b), ordered.matvec(b.T, w), ordered.vecmat(w, b), ordered.fsum(y, 0),
+            ordered.fsum(y, 1), ordered.fsum(a, -1))))(A, B, v, x))
+
+    assert ordered._fused(jnp)
+    fused = all_of()
+    monkeypatch.setattr(ordered, "_fused", lambda xp: False)
+    for got, ref in zip(fused, all_of()):
+        np.testing.assert_array_equal(got, ref)
