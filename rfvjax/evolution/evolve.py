@@ -15,7 +15,7 @@ import numpy as np
 from rfvjax.controller import Controller
 from rfvjax.evolution import checkpoint as ckpt
 from rfvjax.evolution.finetune import FinetuneConfig, finetune
-from rfvjax.evolution.ga import GAConfig, GAParams, GAState, ask, default_params, init, revise, tell
+from rfvjax.evolution.ga import GAConfig, GAParams, ask, default_params, init, revise, tell
 from rfvjax.ordered import first, twice
 
 __all__ = ["evolve", "make_chunk", "make_refine"]
