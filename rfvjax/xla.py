@@ -4,8 +4,8 @@ settings that make code we do not own (MuJoCo MJX) give a lane the same bits in 
 rfvjax's own code needs neither: it adds in a fixed order (:mod:`rfvjax.ordered`) and runs a
 lone lane as two, so a membership, a plant rollout or a GA step is bit-identical alone, in any
 slot of any batch and on any device count under jax's defaults (under these settings it fuses
-the terms of its small products, which compiles faster and gives the same bits). ``mjx.step`` is not: measured
-with jax/jaxlib 0.10.2 on an AVX-512 CPU (``benchmarks/RESULTS.md`` has the reproduction), a
+the terms of its small products, which compiles faster and gives the same bits). ``mjx.step``
+is not: measured with jax/jaxlib 0.10.2 on an AVX-512 CPU (``benchmarks/RESULTS.md`` has the reproduction), a
 robot's positions after a few steps differ in the last bits between a batch of 64 and one of
 1,024, and between batches of 12 or 1 and one of 64, because
 
@@ -31,6 +31,11 @@ __all__ = ["DETERMINISTIC_FLAGS", "configure", "is_deterministic"]
 DETERMINISTIC_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_max_isa=AVX")
 
 
+# Set when configure() added the determinism flags after jax had created its backend, where
+# they do nothing.
+_LATE = False
+
+
 def _name(flag: str) -> str:
     return flag.split("=", 1)[0].lstrip("-")
 
@@ -51,15 +56,12 @@ def configure(devices: int | None = None, deterministic: bool = True) -> str:
     added = [f for f in wanted if _name(f) not in present]
     if added and _backend_started():
         global _LATE
-        _LATE = True
+        # Only the determinism flags decide is_deterministic(); a late device count does not.
+        _LATE = _LATE or any(f in DETERMINISTIC_FLAGS for f in added)
         warnings.warn(f"jax has already created its backend, so {' '.join(added)} take effect only in a new "
                       "process: call rfvjax.xla.configure() before anything touches jax arrays", stacklevel=2)
     os.environ["XLA_FLAGS"] = " ".join(flags + added)
     return os.environ["XLA_FLAGS"]
-
-
-# Set when configure() added flags after jax had created its backend, where they do nothing.
-_LATE = False
 
 
 def _backend_started() -> bool:

@@ -27,3 +27,12 @@ def test_a_call_after_jax_started_warns_and_does_not_count(monkeypatch):
     assert not xla.is_deterministic()
     # So products are formed whole: fused multiply-adds may be on.
     assert not ordered._fused(jnp)
+
+
+def test_a_late_device_count_alone_keeps_the_flags_effective(monkeypatch):
+    jnp.zeros(1).block_until_ready()
+    monkeypatch.setattr(xla, "_LATE", False)
+    monkeypatch.setenv("XLA_FLAGS", " ".join(xla.DETERMINISTIC_FLAGS))  # present since the start, as in conftest
+    with pytest.warns(UserWarning, match="device_count=5"):
+        xla.configure(devices=5)
+    assert xla.is_deterministic()
