@@ -67,15 +67,15 @@ def _fused(xp) -> bool:
 
 def fsum(x, axis: int = -1, xp=jnp):
     """Sum over ``axis`` in a fixed pairwise order (elementwise adds of slices, no reduction op)."""
-    x = xp.asarray(x)
-    if _fused(xp) and 0 < x.shape[axis] <= _TERMS:
+    x, fused = xp.asarray(x), _fused(xp)
+    if fused and 0 < x.shape[axis] <= _TERMS:
         # Slices in place: moving the axis first would copy a transposed array.
         return _pairwise([jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])])
     x = xp.moveaxis(x, axis, 0)
     n = x.shape[0]
     if n == 0:
         return xp.zeros(x.shape[1:], x.dtype)
-    while n > (_TERMS if _fused(xp) else 1):
+    while n > (_TERMS if fused else 1):
         h = n // 2
         s = x[:h] + x[h:2 * h]
         x = xp.concatenate([s, x[2 * h:]]) if n % 2 else s
