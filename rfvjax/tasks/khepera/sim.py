@@ -37,8 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
-from rfvjax import ordered
-from rfvjax.ordered import fmean
+from rfvjax.ordered import first, fmean, twice
 from rfvjax.tasks.khepera import mjcf, robot
 from rfvjax.tasks.khepera.scenario import _bilinear, stack_lamps
 
@@ -259,7 +258,7 @@ def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskCo
         # XLA squeezes a batch of one robot away and compiles mjx.step for it with other
         # kernels (other bits); a lone robot runs as two identical ones instead, so its fitness
         # is the one it gets in any batch.
-        return ordered.first(evaluate(world, spec, ordered.twice(pop), config, key, record=record))
+        return first(evaluate(world, spec, twice(pop), config, key, record=record))
     rep = jax.tree.map(lambda a: jnp.repeat(a, E, axis=0), pop)
     sid = jnp.tile(jnp.arange(E, dtype=jnp.int32), P)
     env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(key, sid, E))
@@ -322,9 +321,9 @@ def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(),
     """
     E = world.start.shape[0]
     if E == 1:  # a batch of one robot compiles to other bits: run two (see evaluate)
-        mem = ordered.twice(memory0) if memory_per_scenario else memory0
-        doubled = world._replace(**ordered.twice({f: getattr(world, f) for f in _PER_SCENARIO}))
-        return ordered.first(run_policy(doubled, policy, mem, config, key, memory_per_scenario=memory_per_scenario))
+        mem = twice(memory0) if memory_per_scenario else memory0
+        doubled = world._replace(**twice({f: getattr(world, f) for f in _PER_SCENARIO}))
+        return first(run_policy(doubled, policy, mem, config, key, memory_per_scenario=memory_per_scenario))
     sid = jnp.arange(E, dtype=jnp.int32)
     env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(key, sid, E))
     observe, advance = _loop(world, config, True)
