@@ -15,33 +15,14 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.spatial import Delaunay
 
 from rfvjax.delaunay import membership, membership_trajectory
+from rfvjax.testing import scipy_membership
 
 try:  # run as a script or as a module
     from benchmarks._record import report, table
 except ImportError:  # pragma: no cover
     from _record import report, table
-
-
-def scipy_membership(sites: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """The SciPy baseline (also the tests' trusted reference): memberships (Q, K), NaN outside."""
-    return scipy_membership_and_simplex(sites, x)[0]
-
-
-def scipy_membership_and_simplex(sites: np.ndarray, x: np.ndarray):
-    """(memberships (Q, K), scipy's simplex index per query, -1 outside the hull)."""
-    K, n = sites.shape
-    tri = Delaunay(sites)
-    s = tri.find_simplex(x)
-    T = tri.transform[s]
-    b = np.einsum("qij,qj->qi", T[:, :n, :], x - T[:, n, :])
-    bc = np.c_[b, 1.0 - b.sum(1)]
-    mu = np.zeros((len(x), K))
-    np.put_along_axis(mu, tri.simplices[s], bc, 1)
-    mu[s < 0] = np.nan  # outside the hull: scipy has no answer
-    return mu, s
 
 
 def smooth_trajectories(rng, sites: np.ndarray, T: int) -> np.ndarray:

@@ -27,44 +27,13 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-from scipy.spatial import Delaunay  # noqa: E402
+
+from rfvjax.testing import python_closed_loop  # noqa: E402
 
 try:
     from benchmarks._record import median_time, report, table
 except ImportError:  # run as a script from benchmarks/
     from _record import median_time, report, table
-
-BOUNDS = (-2.5, 2.5)
-
-
-def python_closed_loop(sites, coeffs, active, yr, lo=BOUNDS[0], hi=BOUNDS[1]):
-    """Plant + RFV controller (inputs [y_r(t+1), y_p(t)], one internal unit) in plain Python.
-
-    Returns y_p(1) .. y_p(T). Memberships from scipy's Delaunay of the active sites; the query
-    must lie in their hull (scipy has no answer outside it).
-    """
-    sites = np.asarray(sites, np.float64)[np.asarray(active, bool)]
-    coeffs = np.asarray(coeffs, np.float64)[np.asarray(active, bool)]
-    tri = Delaunay(sites)
-    n = sites.shape[1]
-    yp, yp_prev, h = 0.0, 0.0, 0.0
-    out = np.empty(len(yr))
-    clip = lambda v: min(max(v, 0.0), 1.0)  # noqa: E731
-    for t in range(len(yr)):
-        I = np.array([clip((yr[t] - lo) / (hi - lo)), clip((yp - lo) / (hi - lo)), clip(h)])
-        s = int(tri.find_simplex(I))
-        if s < 0:
-            raise ValueError(f"query {I} is outside the hull of the sites")
-        T = tri.transform[s]
-        b = T[:n] @ (I - T[n])
-        w = np.append(b, 1.0 - b.sum())
-        rules = tri.simplices[s]
-        O = w @ (coeffs[rules, :, 0] + coeffs[rules, :, 1:] @ I)
-        u, h = float(O[0]), float(O[1])
-        yp, yp_prev = yp * yp_prev * (yp + 2.5) / (1 + yp * yp + yp_prev * yp_prev) + u, yp
-        out[t] = yp
-    return out
-
 
 def population(rng, P, K=40):
     """GA-like plant controllers: the cube's 8 corners + 0..12 random rules, N(0, 0.5) consequents."""

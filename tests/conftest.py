@@ -8,7 +8,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 # The trusted reference, shared with the benchmark baseline: (mu, scipy simplex id).
-from benchmarks.bench_membership import scipy_membership_and_simplex as scipy_membership  # noqa: E402,F401
+from rfvjax.testing import scipy_membership_and_simplex as scipy_membership  # noqa: E402,F401
 
 
 @pytest.fixture

@@ -9,12 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks.bench_plant import python_closed_loop
 from conftest import assert_batch_invariant, assert_same_bits
 from rfvjax import cli, rules
 from rfvjax.controller import Controller
 from rfvjax.evolution import FinetuneConfig, GAConfig, evolve, finetune
 from rfvjax.tasks import plant
+from rfvjax.testing import python_closed_loop
 
 SPEC = plant.make_spec(capacity=20)
 
