@@ -83,7 +83,7 @@ def _stats(x) -> dict:
 
 def _analyse(scs, tr, held_out) -> dict:
     """Turns and semantics of one controller from its recorded trajectories on ``scs``."""
-    from rfvjax.tasks.khepera.scenario import passages, turns_taken
+    from rfvjax.tasks.khepera.turns import passages, turns_taken
 
     per, hs, flags = {}, [], []
     for e, sc in enumerate(scs):
@@ -145,14 +145,15 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     from rfvjax import rules
     from rfvjax.controller import Controller
     from rfvjax.evolution import GAConfig, evolve
-    from rfvjax.tasks.khepera import plot, scenario, sim
+    from rfvjax.tasks.khepera import plot, sim
+    from rfvjax.tasks.khepera.maze import HELD_OUT, TRAIN, family
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     spec = sim.make_spec(capacity=32)
     apriori_path = Path(apriori) if apriori is not None else rules.apriori_khepera_path()
     apriori_ctrl = rules.load(apriori_path, spec=spec)[1] if "apriori" in conditions else None
-    train, everything = scenario.family(scenario.TRAIN), scenario.family()
+    train, everything = family(TRAIN), family()
     world = sim.make_world(train)
     fitness = sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps))  # one function object: one compilation
     bound = sim.fitness_bound(train, steps)
@@ -202,7 +203,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     compile_s = compile_s()
     for k, cond in enumerate(conditions):
         rows = range(k * runs, (k + 1) * runs)
-        analyses = [_analyse(everything, {n: tr[n][i] for n in tr}, scenario.HELD_OUT) for i in rows]
+        analyses = [_analyse(everything, {n: tr[n][i] for n in tr}, HELD_OUT) for i in rows]
         # The best controller is the one that is best when run alone, not the luckiest in a batch.
         i = int(np.argmax(res[cond]["fitness_alone_per_run"]))
         res[cond].update({
@@ -252,12 +253,12 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         "protocol": {"runs": runs, "generations": generations, "pop_size": pop_size, "seed": seed,
                      "p_crossover": 0.8, "p_mutation": 0.3, "p_add": 0.1, "p_delete": 0.1,
                      "tournament_size": config.tournament_size, "elites": config.elites, "capacity": spec.capacity,
-                     "init_rules": list(config.init_rules), "train": list(scenario.TRAIN),
-                     "held_out": list(scenario.HELD_OUT), "steps": steps, "eval_steps": eval_steps,
+                     "init_rules": list(config.init_rules), "train": list(TRAIN),
+                     "held_out": list(HELD_OUT), "steps": steps, "eval_steps": eval_steps,
                      "apriori_rules": str(apriori_path) if "apriori" in conditions else None,
                      "full_protocol": runs == FULL["runs"] and generations == FULL["generations"] and pop_size == 50},
         "conditions": res,
-        "fitness_bound": {"mean": float(bound.mean()), "per_scenario": dict(zip(scenario.TRAIN, bound.tolist()))},
+        "fitness_bound": {"mean": float(bound.mean()), "per_scenario": dict(zip(TRAIN, bound.tolist()))},
         "wall_time_s": sum(walls.values()),
         "compile_time_s": compile_s,
         "paper_table2": PAPER_TABLE2,

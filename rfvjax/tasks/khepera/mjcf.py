@@ -127,7 +127,7 @@ def broadphase_misses(sc: Scenario, k: int = MAX_PAIRS, n: int = 100_000, seed: 
     ``mjx.collision`` ranks them). Positions are uniform in the bounds, kept if they touch."""
     import numpy as np
 
-    from rfvjax.tasks.khepera.scenario import _segment_distance
+    from rfvjax.tasks.khepera.geometry import segment_distance
 
     lo_x, lo_y, hi_x, hi_y = sc.bounds
     p = np.random.default_rng(seed).uniform([lo_x, lo_y], [hi_x, hi_y], (n, 2))
@@ -135,7 +135,7 @@ def broadphase_misses(sc: Scenario, k: int = MAX_PAIRS, n: int = 100_000, seed: 
     c = (W[:, :2] + W[:, 2:]) / 2
     half = np.linalg.norm(W[:, 2:] - W[:, :2], axis=1) / 2
     rbound = np.sqrt(half ** 2 + (sc.wall_thickness / 2) ** 2 + (WALL_HEIGHT / 2) ** 2)  # a box's, as MuJoCo sets it
-    touch = _segment_distance(p, W) - sc.wall_thickness / 2 < robot.RADIUS + 0.002
+    touch = segment_distance(p, W) - sc.wall_thickness / 2 < robot.RADIUS + 0.002
     keep = touch.any(1)
     if not keep.any() or len(W) <= k:
         return 0.0

@@ -13,7 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 from rfvjax.tasks.khepera import mjcf, robot
-from rfvjax.tasks.khepera.scenario import Scenario, geodesic, stack_lamps
+from rfvjax.tasks.khepera.geometry import geodesic
+from rfvjax.tasks.khepera.scenario import Scenario, stack_lamps
 
 __all__ = ["NativeRobots"]
 

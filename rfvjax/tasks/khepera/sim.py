@@ -39,7 +39,8 @@ import numpy as np
 from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
 from rfvjax.ordered import first, fmean, twice
 from rfvjax.tasks.khepera import mjcf, robot
-from rfvjax.tasks.khepera.scenario import _bilinear, stack_lamps
+from rfvjax.tasks.khepera.geometry import bilinear
+from rfvjax.tasks.khepera.scenario import stack_lamps
 
 __all__ = ["TaskConfig", "World", "Env", "make_world", "make_spec", "contact_distances", "evaluate",
            "fitness_fn", "run_policy", "Evaluation", "evaluate_jit", "run_policy_jit", "fitness_bound"]
@@ -167,7 +168,7 @@ def contact_distances(d) -> jax.Array:
 
 
 def _geodesic(world: World, sid, xy):
-    return _bilinear(world.origin[sid], world.field[sid], xy, jnp)
+    return bilinear(world.origin[sid], world.field[sid], xy, jnp)
 
 
 def _sense(world: World, config: TaskConfig, d, sid, key):

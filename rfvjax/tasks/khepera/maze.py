@@ -1,0 +1,134 @@
+"""The paper's eight scenarios (section 5.2): one H-tree maze, three lamps on or off.
+
+The family (:func:`family`): one H-tree maze of 12 cm corridors (a complete binary tree of
+T-junctions, depth 3) shared by all eight scenarios. Scenario ``"LRL"`` has its three lamps on,
+off, on: lamp ``i`` sits beside the corridor halfway before intersection ``i`` (30-36 cm from it,
+beyond the 25 cm a lamp can be seen from, so the signal must be remembered) and means "turn
+left at the next intersection" when on. The target is the leaf the three turns lead to; the
+other seven leaves are dead ends. All scenarios share walls, so one MJX model serves them all.
+
+Each scenario is built as a scenario-file dict and validated by
+:func:`rfvjax.tasks.khepera.scenario.from_dict`, exactly as a file would be.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import json
+
+import numpy as np
+
+from rfvjax.tasks.khepera.scenario import FORMAT, VERSION, Scenario, from_dict
+
+__all__ = ["CELL", "TRAIN", "HELD_OUT", "family"]
+
+CELL = 0.12  # corridor width of the generated family, metres (a Khepera is 55 mm wide)
+
+# The paper trains on e = 4 scenarios. These four turn each way twice at every intersection and
+# contain every (previous turn, next turn) pair, so a controller must also learn to forget.
+TRAIN = ("LLR", "LRL", "RLL", "RRR")
+HELD_OUT = ("LLL", "LRR", "RLR", "RRL")
+
+# Corridor lengths in cells between the junctions of the H-tree: the stem (start to the first
+# junction), then each level's branches. Lamps sit at half a branch (>= 30 cm) before each junction.
+_STEM, _LEVELS = 5, (6, 5, 3)
+
+
+def _rot(v, left: bool):
+    return (-v[1], v[0]) if left else (v[1], -v[0])
+
+
+def _tree_cells():
+    """Open cells and (junction, heading-in) of the full H-tree, in cell units; J1 at (0, 0)."""
+    cells = {(0, -k) for k in range(_STEM + 1)}
+    frontier = [((0, 0), (0, 1))]
+    for L in _LEVELS:
+        nxt = []
+        for (jx, jy), h in frontier:
+            for left in (True, False):
+                d = _rot(h, left)
+                cells |= {(jx + d[0] * k, jy + d[1] * k) for k in range(1, L + 1)}
+                nxt.append(((jx + d[0] * L, jy + d[1] * L), d))
+        frontier = nxt
+    return cells
+
+
+def _walls_from_cells(cells) -> list:
+    """Maximal straight walls along every edge between an open and a closed cell."""
+    edges = {"h": set(), "v": set()}  # h: edge below cell (i, j) at y = j - 1/2; v: left of (i, j)
+    for i, j in cells:
+        for di, dj, kind, key in ((0, -1, "h", (i, j)), (0, 1, "h", (i, j + 1)), (-1, 0, "v", (i, j)),
+                                  (1, 0, "v", (i + 1, j))):
+            if (i + di, j + dj) not in cells:
+                edges[kind].add(key)
+    walls = []
+    for kind, es in edges.items():
+        along = 0 if kind == "h" else 1
+        lines = {}
+        for e in es:
+            lines.setdefault(e[1 - along], []).append(e[along])
+        for c, ks in lines.items():
+            ks = sorted(ks)
+            runs = [[ks[0], ks[0]]]
+            for k in ks[1:]:
+                if k == runs[-1][1] + 1:
+                    runs[-1][1] = k
+                else:
+                    runs.append([k, k])
+            for a, b in runs:
+                lo, hi = a - 0.5, b + 0.5
+                if kind == "h":
+                    walls.append((lo, c - 0.5, hi, c - 0.5))
+                else:
+                    walls.append((c - 0.5, lo, c - 0.5, hi))
+    return sorted(walls)
+
+
+@functools.lru_cache(maxsize=None)
+def _family_dicts() -> dict:
+    cells = _tree_cells()
+    walls = [[v * CELL for v in w] for w in _walls_from_cells(cells)]
+    # Extend each wall by half its thickness at both ends so that corners close.
+    th = 0.01
+    ext = []
+    for x0, y0, x1, y1 in walls:
+        dx, dy = np.sign(x1 - x0) * th / 2, np.sign(y1 - y0) * th / 2
+        ext.append([round(x0 - dx, 6), round(y0 - dy, 6), round(x1 + dx, 6), round(y1 + dy, 6)])
+    xs = [c[0] for c in cells]
+    ys = [c[1] for c in cells]
+    bounds = [(min(xs) - 1) * CELL, (min(ys) - 1) * CELL, (max(xs) + 1) * CELL, (max(ys) + 1) * CELL]
+    out = {}
+    for signals in itertools.product((True, False), repeat=3):
+        name = "".join("L" if s else "R" for s in signals)
+        j, h = np.zeros(2), np.array([0.0, 1.0])  # junction (metres) and heading into it
+        seg = [_STEM, *_LEVELS]
+        lamps, inter = [], []
+        for level, on in enumerate(signals):
+            # Halfway along the corridor into this junction, 1.5 cm from its left-hand wall.
+            pos = j - h * seg[level] / 2 * CELL + np.array(_rot(h, True)) * (CELL / 2 - 0.015)
+            lamps.append({"pos": [round(float(v), 6) for v in pos], "on": on})
+            inter.append({"pos": [round(float(v), 6) for v in j], "turn": "left" if on else "right"})
+            h = np.array(_rot(h, on), float)
+            j = j + h * seg[level + 1] * CELL
+        target = [round(float(v), 6) for v in j]
+        out[name] = {
+            "format": FORMAT, "version": VERSION, "name": name,
+            "description": (f"H-tree maze, lamps {'/'.join('on' if s else 'off' for s in signals)}: turns "
+                            f"{', '.join('left' if s else 'right' for s in signals)}."),
+            "bounds": [round(b, 6) for b in bounds], "wall_thickness": th, "walls": ext,
+            "lamps": lamps,
+            "start": {"pos": [0.0, -_STEM * CELL], "heading": 90.0},
+            "target": target, "intersections": inter,
+        }
+    return out
+
+
+def family(names=None) -> list[Scenario]:
+    """The eight H-tree scenarios (or those named, e.g. :data:`TRAIN`), validated like files."""
+    ds = _family_dicts()
+    names = tuple(ds) if names is None else tuple(names)
+    unknown = [n for n in names if n not in ds]
+    if unknown:
+        raise ValueError(f"unknown scenario {unknown[0]!r}; the family is {', '.join(ds)}")
+    return [from_dict(json.loads(json.dumps(ds[n]))) for n in names]
