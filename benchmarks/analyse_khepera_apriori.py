@@ -18,7 +18,7 @@ import numpy as np
 
 from rfvjax import delaunay, rules
 from rfvjax.controller import Controller
-from rfvjax.tasks.khepera import scenario, sim
+from rfvjax.tasks.khepera import apriori_path, scenario, sim
 
 
 def main(argv=None):
@@ -29,7 +29,7 @@ def main(argv=None):
     spec = sim.make_spec(capacity=32)
     scs = scenario.family(scenario.TRAIN)
     world = sim.make_world(scs)
-    ctrls = {"Table 3 alone": rules.load(rules.apriori_khepera_path(), spec=spec)[1]}
+    ctrls = {"Table 3 alone": rules.load(apriori_path(), spec=spec)[1]}
     for c in ("plain", "apriori"):
         ctrls[f"best {c}"] = rules.load(f"{out}/best_{c}.json", spec=spec)[1]
     pop = Controller(*(jnp.stack([jnp.asarray(getattr(c, f)) for c in ctrls.values()]) for f in Controller._fields))

@@ -269,5 +269,12 @@ def load(path, spec: ControllerSpec | None = None, dtype=jnp.float32) -> tuple[C
 
 
 def apriori_khepera_path() -> Path:
-    """The shipped a-priori rule file for the Khepera robot (paper Table 3, six frozen rules)."""
-    return Path(__file__).resolve().parent / "data" / "khepera_apriori.json"
+    """Deprecated alias of :func:`rfvjax.tasks.khepera.apriori_path` (the file moved to the task);
+    removed in the next release."""
+    import warnings
+
+    from rfvjax.tasks.khepera import apriori_path
+
+    warnings.warn("rfvjax.rules.apriori_khepera_path() is deprecated; use rfvjax.tasks.khepera.apriori_path()",
+                  DeprecationWarning, stacklevel=2)
+    return apriori_path()

@@ -8,6 +8,7 @@ import pytest
 from conftest import scipy_membership
 from rfvjax import controller as C
 from rfvjax import rules
+from rfvjax.tasks.khepera import apriori_path
 
 SPEC = C.ControllerSpec(n_inputs=2, n_outputs=1, n_internal=1, capacity=12, input_low=(-2.0, 0.0), input_high=(2.0, 1.0))
 _rollout = jax.jit(lambda ctrl, xs, h0: C.rollout(SPEC, ctrl, xs, h0))
@@ -105,7 +106,7 @@ def test_population_vmap_and_gradient():
 
 
 def test_table3_apriori_rules_behave_as_described():
-    spec, ctrl = rules.load(rules.apriori_khepera_path())
+    spec, ctrl = rules.load(apriori_path())
     assert spec.n_rule_inputs == 6 and int(ctrl.active.sum()) == 6 and bool(ctrl.frozen[:6].all())
     # Free road, light seen -> full speed and the flag goes up; then an obstacle ahead with the
     # flag set -> right motor only (turn left), and the flag is reset.

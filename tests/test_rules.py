@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from rfvjax import _jsonio, rules
 from rfvjax.controller import Controller, ControllerSpec, empty
 from rfvjax.rules import RuleFileError
+from rfvjax.tasks.khepera import apriori_path
 
 
 def _controller(spec, n_rules, seed=0, slots=None):
@@ -100,7 +101,7 @@ def test_unsaveable_controller_is_refused(tmp_path):
 
 
 def test_khepera_table3():
-    spec, ctrl = rules.load(rules.apriori_khepera_path())
+    spec, ctrl = rules.load(apriori_path())
     assert (spec.n_inputs, spec.n_outputs, spec.n_internal, spec.capacity) == (5, 2, 1, 32)
     assert spec.input_low == (0.0,) * 5 and spec.input_high == (1.0,) * 5
     assert spec.internal_low == (0.0,) and spec.internal_high == (1.0,)
@@ -118,10 +119,16 @@ def test_khepera_table3():
     np.testing.assert_array_equal(ctrl.sites[:6], sites)
     np.testing.assert_array_equal(ctrl.coeffs[:6, :, 0], a0)
     assert not np.any(ctrl.coeffs[:, :, 1:]) and not np.any(ctrl.sites[6:])
-    d = json.loads(rules.apriori_khepera_path().read_text())
+    d = json.loads(apriori_path().read_text())
     assert d["spec"]["input_names"] == ["L", "C", "R", "B", "G"]
     assert d["spec"]["output_names"] == ["v1", "v2"] and d["spec"]["internal_names"] == ["y1"]
     assert "GECCO 2005" in d["description"] and "Table 3" in d["description"]
+
+
+def test_apriori_khepera_path_is_a_deprecated_alias():
+    with pytest.warns(DeprecationWarning, match=r"rfvjax\.tasks\.khepera\.apriori_path\(\)"):
+        old = rules.apriori_khepera_path()
+    assert old == apriori_path() and old.is_file()
 
 
 # ---- validation -------------------------------------------------------------------------------

@@ -145,13 +145,14 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     from rfvjax import rules
     from rfvjax.controller import Controller
     from rfvjax.evolution import GAConfig, evolve
+    from rfvjax.tasks import khepera as K
     from rfvjax.tasks.khepera import plot, sim
     from rfvjax.tasks.khepera.maze import HELD_OUT, TRAIN, family
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     spec = sim.make_spec(capacity=32)
-    apriori_path = Path(apriori) if apriori is not None else rules.apriori_khepera_path()
+    apriori_path = Path(apriori) if apriori is not None else K.apriori_path()
     apriori_ctrl = rules.load(apriori_path, spec=spec)[1] if "apriori" in conditions else None
     train, everything = family(TRAIN), family()
     world = sim.make_world(train)

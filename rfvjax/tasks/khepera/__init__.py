@@ -5,8 +5,10 @@ to walls, the geodesic distance field), :mod:`.maze` (the paper's eight-scenario
 :mod:`.turns` (turns taken along a trajectory), :mod:`.robot` (geometry and sensor model),
 :mod:`.mjcf` (the MuJoCo model), :mod:`.sim` (MJX populations and the fitness), :mod:`.native`
 (the same in MuJoCo C), :mod:`.policies` (hand-written controllers) and :mod:`.plot` (top-down
-figures).
+figures). :func:`apriori_path` is the shipped rule file of the paper's a-priori rules (Table 3).
 """
+
+from pathlib import Path
 
 from rfvjax.tasks.khepera import geometry, maze, mjcf, native, plot, policies, robot, scenario, sim, turns
 from rfvjax.tasks.khepera.maze import HELD_OUT, TRAIN, family
@@ -19,4 +21,10 @@ from rfvjax.tasks.khepera.turns import turns_taken
 __all__ = ["geometry", "maze", "mjcf", "native", "plot", "policies", "robot", "scenario", "sim", "turns",
            "plot_internal", "plot_scenario", "HELD_OUT", "TRAIN", "Scenario", "ScenarioError", "family", "turns_taken",
            "Evaluation", "TaskConfig", "World", "evaluate", "fitness_bound", "fitness_fn", "make_spec", "make_world",
-           "run_policy"]
+           "run_policy", "apriori_path"]
+
+
+def apriori_path() -> Path:
+    """The shipped a-priori rule file for the Khepera robot (paper Table 3, six frozen rules),
+    for :func:`rfvjax.rules.load`."""
+    return Path(__file__).resolve().parent / "data" / "apriori.json"
