@@ -1,0 +1,80 @@
+"""Delaunay-simplex membership of the Recurrent Fuzzy Voronoi model, in jitted JAX.
+
+Kavka, Schoenauer and Roggero, "Evolution of Voronoi based Fuzzy Recurrent Controllers",
+GECCO 2005, eq. 7 and Fig. 3: the membership of input ``x`` in rule ``k`` is the barycentric
+coordinate of ``x`` with respect to site ``P_k`` in the Delaunay simplex that contains ``x``,
+and 0 when ``P_k`` is not a vertex of that simplex.
+
+How it is computed. The Delaunay simplex containing ``x`` is the optimal basis of the linear
+programme (paraboloid lifting)
+
+    min  sum_i lam_i c(p_i)   s.t.  sum_i lam_i p_i = x,  sum_i lam_i = 1,  lam >= 0,
+
+with ``c(p) = |p|^2`` and the optimal ``lam`` are the barycentric coordinates. We solve it with
+a small revised simplex method on a fixed-capacity tableau, so shapes never depend on how many
+sites are active:
+
+* ``n + 1`` *virtual vertices* of a bounding simplex around the unit cube make the problem
+  feasible for every query in the cube. A lexicographic cost first minimises the total weight on
+  virtual vertices and only then the lifted cost, so inside the convex hull of the real sites the
+  answer is exactly their Delaunay triangulation, whatever the size of the bounding simplex.
+* Outside the hull some weight stays on virtual vertices; we renormalise the real-site weights.
+  The result is continuous, non-negative and sums to 1 over the real sites (see
+  :func:`membership`).
+* Degenerate site sets are normal here (a-priori rules on unit-cube corners are co-spherical), so
+  the lifting gets a *symbolic* perturbation: a third cost level ``q(p) = p^T Q p`` with a fixed
+  generic ``Q``, consulted only where the lifted costs tie within tolerance. It depends only on a
+  site's coordinates, so every query sees one consistent triangulation: memberships stay
+  continuous and padded and compacted site sets give identical results, while sites in general
+  position keep exactly their Delaunay triangulation. Dantzig pricing
+  switches to Bland's rule after two non-improving pivots to rule out cycling. Duplicate sites
+  are solved once and share their weight equally.
+* Only the right-hand side depends on ``x``, so an optimal basis for one query is dual feasible
+  for every query of the same site set. Batched cold queries start a dual simplex from the basis
+  of the nearest *anchor* (one per site), pivoting cheaply on a tableau and then re-pricing the
+  final basis exactly to verify it (:func:`solve_from_anchors`); rollouts start from the
+  previous step's basis (:func:`solve_dual`), which typically needs no pivot at all.
+
+* A query's result does not depend on the batch it is solved in, bit for bit: sums and small
+  products add in a fixed order (:mod:`rfvjax.ordered`), a lone query is solved as two, and the
+  compacted batch solvers resume a lane's pivots exactly, so every lane follows the pivot path
+  it would follow alone.
+
+Everything here is pure and traceable; jit and vmap are the caller's.
+
+Modules, one concept each: :mod:`~rfvjax.delaunay.lp` (the programme and its types),
+:mod:`~rfvjax.delaunay.basis` (inverses, pivots, pricing tests), :mod:`~rfvjax.delaunay.simplex`
+(primal, dual and batched dual solvers), :mod:`~rfvjax.delaunay.compaction` (lane compaction
+under vmap), :mod:`~rfvjax.delaunay.anchors` (cold queries), :mod:`~rfvjax.delaunay.readout`
+(memberships from a basis), :mod:`~rfvjax.delaunay.tracking` (trajectories) and
+:mod:`~rfvjax.delaunay.api` (the checked public calls).
+"""
+
+from rfvjax.delaunay.anchors import Anchors, build_anchors, solve_from_anchors
+from rfvjax.delaunay.api import membership, membership_info, membership_trajectory
+from rfvjax.delaunay.basis import refactor
+from rfvjax.delaunay.lp import Info, LPState, SiteSet, build
+from rfvjax.delaunay.readout import basic_weights, grouped, weights
+from rfvjax.delaunay.simplex import solve_dual, solve_dual_batch, solve_primal
+from rfvjax.delaunay.tracking import track
+
+__all__ = [
+    "SiteSet",
+    "LPState",
+    "Anchors",
+    "Info",
+    "build",
+    "build_anchors",
+    "solve_primal",
+    "solve_dual",
+    "solve_from_anchors",
+    "refactor",
+    "weights",
+    "basic_weights",
+    "grouped",
+    "solve_dual_batch",
+    "membership",
+    "membership_info",
+    "membership_trajectory",
+    "track",
+]

@@ -1,0 +1,133 @@
+"""The public entry points: checked, jitted memberships of query batches and trajectories."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfvjax.delaunay.anchors import build_anchors, solve_chunk
+from rfvjax.delaunay.lp import Info, build
+from rfvjax.delaunay.readout import weights
+from rfvjax.delaunay.simplex import solve_primal
+from rfvjax.delaunay.tracking import track
+from rfvjax.ordered import first, twice
+
+__all__ = ["membership", "membership_info", "membership_trajectory"]
+
+def membership_info(sites, active, x, *, chunk: int = 1024):
+    """Like :func:`membership`, also returning :class:`Info` (convergence flag, pivot counts)."""
+    if not isinstance(chunk, (int, np.integer)) or chunk < 2:
+        raise ValueError(f"chunk must be an int >= 2, got {chunk!r}")
+    sites, active, x = _check(sites, active, x)
+    return _membership_info(sites, active, x, chunk)
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _membership_info(sites, active, x, chunk):
+    # Jitted here so that eager callers compile once per shape; inside a caller's jit it inlines.
+    n = sites.shape[1]
+    batch = x.shape[:-1]
+    flat = x.reshape((-1, n))
+
+    def solve(qs):
+        st = solve_chunk(ss, anchors, qs)
+        return jax.vmap(lambda s, q: weights(ss, s, q))(st, qs), st.converged, st.pivots
+
+    Q = flat.shape[0]
+    if Q == 1:
+        # A batch of one is squeezed away and compiled with other fusions (fused multiply-adds
+        # round differently): a lone query is solved as two, so that it gets the bits it gets
+        # in any batch.
+        mu, info = first(_membership_info(sites, active, twice(flat), chunk))
+        return mu.reshape(batch + mu.shape[1:]), Info(info.converged.reshape(batch), info.pivots.reshape(batch))
+    ss = build(sites, active)
+    anchors = build_anchors(ss, sites, active)
+    if Q > chunk:
+        pad = (-Q) % chunk
+        padded = jnp.concatenate([flat, jnp.broadcast_to(flat[-1:], (pad, n))]) if pad else flat
+        mu, conv, piv = jax.lax.map(solve, padded.reshape((-1, chunk, n)))
+        mu, conv, piv = mu.reshape((-1, mu.shape[-1]))[:Q], conv.reshape(-1)[:Q], piv.reshape(-1)[:Q]
+    else:
+        mu, conv, piv = solve(flat)
+    K = sites.shape[0]
+    return mu.reshape(batch + (K,)), Info(conv.reshape(batch), piv.reshape(batch))
+
+
+def membership(sites, active, x, *, chunk: int = 1024):
+    """Memberships of queries ``x`` in the rules whose sites are ``sites``.
+
+    Args:
+      sites: (K, n) site coordinates in the unit cube ``[0, 1]^n``. K is a capacity.
+      active: (K,) bool mask; inactive sites get membership exactly 0.
+      x: (..., n) queries. Coordinates are clipped to the unit cube first.
+      chunk: queries solved together per step of ``lax.map`` for large batches.
+
+    Returns:
+      (..., K) memberships: non-negative, summing to 1, 1 at a site's own position. Inside the
+      convex hull of the active sites they are the barycentric coordinates in the Delaunay
+      simplex containing the query (ties on co-spherical sites are split as the module
+      docstring says). Outside the hull the query is written with the least possible weight on
+      the bounding simplex's virtual vertices, and the real-site part of that combination is
+      renormalised to sum to 1: a continuous extension that reduces to the hull's own
+      memberships on its boundary.
+
+    Example:
+      >>> import jax.numpy as jnp
+      >>> sites = jnp.array([[0., 0.], [1., 0.], [0., 1.], [1., 1.]])
+      >>> mu = membership(sites, jnp.ones(4, bool), jnp.array([0.25, 0.25]))
+      >>> float(mu.sum())
+      1.0
+    """
+    return membership_info(sites, active, x, chunk=chunk)[0]
+
+
+def _check(sites, active, x):
+    """Shape, dtype and finiteness checks at the public API (value checks outside jit only)."""
+    # Values are checked only for concrete inputs, decided before any jnp call: inside a trace
+    # even jnp ops on constants give tracers.
+    concrete = {name: not isinstance(v, jax.core.Tracer) for name, v in (("sites", sites), ("x", x))}
+    raw = {"sites": sites, "x": x}
+    sites = jnp.asarray(sites)
+    if not jnp.issubdtype(sites.dtype, jnp.floating):
+        sites = sites.astype(jnp.result_type(float))
+    x = jnp.asarray(x, sites.dtype)
+    active = jnp.asarray(active)
+    if sites.ndim != 2:
+        raise ValueError(f"sites must have shape (K, n), got {sites.shape}")
+    K, n = sites.shape
+    if n < 1 or K < 1:
+        raise ValueError(f"sites must have shape (K, n) with K, n >= 1, got {sites.shape}")
+    if active.shape != (K,):
+        raise ValueError(f"active must have shape ({K},) to match sites {sites.shape}, got {active.shape}")
+    if x.ndim < 1 or x.shape[-1] != n:
+        raise ValueError(f"x must have shape (..., {n}) to match sites {sites.shape}, got {x.shape}")
+    for name in ("sites", "x"):
+        if concrete[name] and not np.all(np.isfinite(np.asarray(raw[name], np.float64))):
+            raise ValueError(f"{name} contains NaN or inf")
+    if concrete["sites"]:
+        s = np.asarray(raw["sites"], np.float64)
+        if np.any((s < 0) | (s > 1)):
+            raise ValueError("sites must lie in the unit cube [0, 1]^n (normalise inputs first)")
+    return sites, active.astype(bool), x
+
+
+def membership_trajectory(sites, active, xs, *, block: int = 32):
+    """Memberships (T, K) along a trajectory xs (T, n), warm-started step to step.
+
+    Gives the same memberships as :func:`membership` on each query, faster on smooth
+    trajectories. Returns (mu, Info).
+    """
+    sites, active, xs = _check(sites, active, xs)
+    if xs.ndim != 2:
+        raise ValueError(f"xs must have shape (T, n), got {xs.shape}")
+    return _membership_trajectory(sites, active, xs, block)
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _membership_trajectory(sites, active, xs, block):
+    ss = build(sites, active)
+    mu, _, info = track(ss, solve_primal(ss, xs[0]), xs, block)
+    return mu, info

@@ -1,0 +1,118 @@
+"""The lifted linear programme of one site set: its columns, costs, tolerances and state types.
+
+Columns are the K real sites followed by the n + 1 virtual vertices of a bounding simplex; the
+three cost levels are the virtual weight, the paraboloid lifting and the symbolic tie-break
+(see :mod:`rfvjax.delaunay`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfvjax.ordered import fsum, vecmat
+
+__all__ = ["SiteSet", "LPState", "Info", "MAX_DUAL_PIVOTS", "tolerances", "build", "rhs"]
+
+# Bounding simplex {z >= -MARGIN, sum(z + MARGIN) <= n (1 + MARGIN) + MARGIN} around [0, 1]^n.
+# Moderate on purpose: its vertices enter the basis outside the hull and huge coordinates would
+# cost precision in float32.
+_MARGIN = 2.0
+
+
+# Pivot cap of every dual simplex solve (a lane that reaches it reports converged=False).
+MAX_DUAL_PIVOTS = 100
+
+
+def tolerances(dtype):
+    """Tolerances: feasibility, pivot size, and one per cost level (virtual, lifted, tie-break).
+
+    The lifted level's tolerance is the crux in float32: it must exceed the rounding noise of
+    the reduced costs (so exact ties on co-spherical sites are seen as ties and go to the
+    tie-break level the same way for every query) yet stay below the gaps of sites in general
+    position (so the triangulation is still Delaunay's).
+    """
+    if jnp.dtype(dtype) == jnp.float64:
+        return 1e-11, 1e-9, (1e-12, 1e-11, 1e-11)
+    return 2e-6, 1e-5, (1e-6, 1e-5, 1e-5)
+
+
+def _perturbation_matrix(n: int) -> np.ndarray:
+    # A fixed, "generic" symmetric matrix: off-diagonal terms break the ties of grids and cube
+    # corners (a separable tie-break would not), irrational-looking entries avoid new ties.
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    q = np.sin(1.0 + 1.7 * i + 2.3 * j + 0.9 * i * j) + np.cos(0.5 + 1.3 * (i + j))
+    return 0.5 * (q + q.T)
+
+
+class SiteSet(NamedTuple):
+    """One site set prepared for the LP. Columns: K real sites, then n + 1 virtual vertices."""
+
+    A: jax.Array  # (n+1, N) float: columns [p - 1/2; 1], N = K + n + 1
+    C: jax.Array  # (3, N) float: lexicographic costs: virtual weight, lifting, tie-break
+    allowed: jax.Array  # (N,) bool: may enter the basis (active, not a later duplicate)
+    rep: jax.Array  # (K,) int32: index of the first identical active site
+    share: jax.Array  # (K,) float: 1 / size of the duplicate group (0 if inactive)
+
+
+class LPState(NamedTuple):
+    """A simplex basis and what the solver needs to continue from it."""
+
+    basis: jax.Array  # (n+1,) int32 column indices
+    Binv: jax.Array  # (n+1, n+1) float
+    xB: jax.Array  # (n+1,) float basic weights
+    D: jax.Array  # (3, N) float reduced costs, one row per cost level
+    converged: jax.Array  # () bool: optimal within the iteration cap
+    pivots: jax.Array  # () int32: pivots of the last solve
+
+
+class Info(NamedTuple):
+    converged: jax.Array  # bool, same batch shape as the queries
+    pivots: jax.Array  # int32, same batch shape as the queries
+
+
+def _virtual_vertices(n: int, dtype) -> jax.Array:
+    side = n * (1.0 + _MARGIN) + _MARGIN
+    v0 = -_MARGIN * np.ones(n)
+    return jnp.asarray(np.vstack([v0, v0 + side * np.eye(n)]), dtype)
+
+
+def build(sites: jax.Array, active: jax.Array) -> SiteSet:
+    """Prepares a site set (K, n) with mask (K,) for :func:`solve_primal` / :func:`solve_dual`."""
+    K, n = sites.shape
+    dtype = sites.dtype
+    active = active.astype(bool)
+    pts = jnp.concatenate([sites, _virtual_vertices(n, dtype)], axis=0)  # (N, n)
+    # Coordinates centred on the cube's centre: the LP is the same, but the basis matrices are
+    # far better conditioned (the all-ones row is then nearly orthogonal to the others), which
+    # is what float32 accuracy hinges on for flat simplices.
+    A = jnp.concatenate([pts.T - 0.5, jnp.ones((1, K + n + 1), dtype)], axis=0)
+    # Lifting centred on the cube's centre: no reduced cost changes (the difference is affine)
+    # but magnitudes, hence float32 rounding, stay small. The third level is a symbolic
+    # perturbation of the lifting: it only decides exact (within tolerance) ties, so it never
+    # moves a triangulation of sites in general position.
+    u = sites - 0.5
+    Q = jnp.asarray(_perturbation_matrix(n), dtype)
+    zeros = jnp.zeros((n + 1,), dtype)
+    C = jnp.stack(
+        [
+            jnp.concatenate([jnp.zeros((K,), dtype), jnp.ones((n + 1,), dtype)]),
+            jnp.concatenate([fsum(u * u, 1), zeros]),
+            jnp.concatenate([fsum(vecmat(u, Q) * u, 1), zeros]),
+        ]
+    )
+    same = jnp.all(sites[:, None, :] == sites[None, :, :], axis=-1) & active[:, None] & active[None, :]
+    rep = jnp.argmax(same, axis=1).astype(jnp.int32)  # first identical active site
+    count = jnp.sum(same, axis=1)
+    share = jnp.where(active, 1.0 / jnp.maximum(count, 1), 0.0).astype(dtype)
+    is_rep = active & (rep == jnp.arange(K))
+    allowed = jnp.concatenate([is_rep, jnp.ones((n + 1,), bool)])
+    return SiteSet(A=A, C=C, allowed=allowed, rep=rep, share=share)
+
+
+def rhs(x: jax.Array) -> jax.Array:
+    x = jnp.clip(x, 0.0, 1.0)  # the domain is the unit cube; sites live in it too
+    return jnp.concatenate([x - 0.5, jnp.ones((1,), x.dtype)])

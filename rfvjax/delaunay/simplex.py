@@ -1,0 +1,178 @@
+"""The careful solvers: primal simplex from the all-virtual basis, dual simplex from any optimal
+basis of the same site set, and the dual simplex for a batch with compaction."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from rfvjax.delaunay.basis import is_basic, lex_argmin, lex_clamp, lex_negative, pivot, refactor
+from rfvjax.delaunay.compaction import compact_round, finish_lanes, take
+from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances
+from rfvjax.ordered import matvec, vecmat
+
+__all__ = ["solve_primal", "solve_dual", "solve_dual_batch"]
+
+def _basic_mask(st: LPState, N: int):
+    return is_basic(st.basis, N)
+
+
+def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200, enabled=True) -> LPState:
+    """Cold solve from the all-virtual basis (always primal feasible for x in the cube).
+
+    ``enabled=False`` (a traced bool is fine) returns the starting basis without pivoting: under
+    vmap this makes the solver a fallback that costs nothing on lanes that do not need it.
+    """
+    n = ss.A.shape[0] - 1
+    K = ss.rep.shape[0]
+    N = ss.A.shape[1]
+    feas_tol, piv_tol, tols = tolerances(ss.A.dtype)
+    b = rhs(x)
+    st0 = refactor(ss, jnp.arange(K, K + n + 1, dtype=jnp.int32), x)
+
+    def entering(st, bland):
+        ok = ss.allowed & ~_basic_mask(st, N)
+        by_level = lex_negative(st.D, ok, tols)
+        neg = by_level[-1]
+        # Dantzig: the most negative price at the first level where some price is negative.
+        level_any = [jnp.any(m) for m in by_level]
+        q = jnp.argmin(jnp.where(neg, st.D[-1], jnp.inf))
+        for lvl in reversed(range(st.D.shape[0] - 1)):
+            q = jnp.where(level_any[lvl], jnp.argmin(jnp.where(neg, st.D[lvl], jnp.inf)), q)
+        return jnp.where(bland, jnp.argmax(neg), q), jnp.any(neg)
+
+    def cond(c):
+        st, _, _, go = c
+        return go & (st.pivots < max_pivots)
+
+    def body(c):
+        st, degen, bland, _ = c
+        q, _ = entering(st, bland)
+        col = matvec(st.Binv, ss.A[:, q])
+        pos = col > piv_tol
+        ratio = jnp.where(pos, jnp.maximum(st.xB, 0.0) / jnp.where(pos, col, 1.0), jnp.inf)
+        rmin = jnp.min(ratio)
+        # Ties in the ratio test: Bland takes the smallest basic index, else the first row.
+        tie = pos & (ratio <= rmin + feas_tol)
+        r_bland = jnp.argmin(jnp.where(tie, st.basis, jnp.iinfo(jnp.int32).max))
+        r = jnp.where(bland, r_bland, jnp.argmax(tie))
+        st = pivot(ss, st, r, q, col, b)
+        degen = jnp.where(rmin <= feas_tol, degen + 1, 0)
+        bland = bland | (degen >= 2)
+        return st, degen, bland, entering(st, bland)[1]
+
+    go0 = entering(st0, jnp.zeros((), bool))[1] & enabled
+    init = (st0, jnp.zeros((), jnp.int32), jnp.zeros((), bool), go0)
+    st, _, _, go = jax.lax.while_loop(cond, body, init)
+    return st._replace(converged=~go)
+
+
+class _DualCarry(NamedTuple):
+    """Everything the dual simplex loop carries: a stopped solve resumes exactly where it was."""
+
+    st: LPState
+    degen: jax.Array  # () int32 consecutive non-improving pivots
+    bland: jax.Array  # () bool: Bland's rule is on (after two non-improving pivots)
+    go: jax.Array  # () bool: infeasible and a column could enter at the last pivot
+
+
+def _dual_leaving(st: LPState, bland, feas_tol):
+    neg = st.xB < -feas_tol
+    r_bland = jnp.argmin(jnp.where(neg, st.basis, jnp.iinfo(jnp.int32).max))
+    return jnp.where(bland, r_bland, jnp.argmin(st.xB)), jnp.any(neg)
+
+
+def _dual_start(ss: SiteSet, st: LPState, x: jax.Array) -> _DualCarry:
+    feas_tol = tolerances(ss.A.dtype)[0]
+    st = st._replace(xB=matvec(st.Binv, rhs(x)), pivots=jnp.zeros((), jnp.int32))
+    no = jnp.zeros((), bool)
+    return _DualCarry(st, jnp.zeros((), jnp.int32), no, _dual_leaving(st, no, feas_tol)[1])
+
+
+def _dual_run(ss: SiteSet, c: _DualCarry, x: jax.Array, limit) -> _DualCarry:
+    """Dual simplex pivots from carry ``c`` until optimal, stuck, or ``c.st.pivots == limit``.
+
+    Running to ``limit`` a and then on to ``limit`` b gives the same carry, bit for bit, as
+    running to b at once: the batched solver relies on it so that a lane's result never depends
+    on which stage of compaction it was finished in.
+    """
+    N = ss.A.shape[1]
+    feas_tol, piv_tol, tols = tolerances(ss.A.dtype)
+    b = rhs(x)
+
+    def cond(c):
+        return c.go & (c.st.pivots < limit)
+
+    def body(c):
+        st, degen, bland, _ = c
+        r, _ = _dual_leaving(st, bland, feas_tol)
+        alpha = vecmat(st.Binv[r], ss.A)
+        elig = ss.allowed & ~_basic_mask(st, N) & (alpha < -piv_tol)
+        ratios = lex_clamp(st.D, tols) / jnp.where(elig, -alpha, 1.0)
+        q = lex_argmin(ratios, elig, tols, bland)
+        ok = jnp.any(elig)  # always true for x in the cube: virtual vertices keep it feasible
+        col = matvec(st.Binv, ss.A[:, q])
+        new = pivot(ss, st, r, q, col, b)
+        st = jax.tree.map(lambda a, o: jnp.where(ok, a, o), new, st)
+        flat = jnp.all(ratios[:, q] <= jnp.asarray(tols, ratios.dtype))
+        degen = jnp.where(flat, degen + 1, 0)
+        bland = bland | (degen >= 2)
+        return _DualCarry(st, degen, bland, ok & _dual_leaving(st, bland, feas_tol)[1])
+
+    return jax.lax.while_loop(cond, body, c)
+
+
+def _dual_result(ss: SiteSet, c: _DualCarry) -> LPState:
+    # Converged means primal feasible: a lane can also stop because no column may enter, which
+    # exact arithmetic rules out but rounding on flat site sets does not.
+    feas_tol = tolerances(ss.A.dtype)[0]
+    return c.st._replace(converged=~c.go & jnp.all(c.st.xB >= -feas_tol))
+
+
+def solve_dual(ss: SiteSet, st: LPState, x: jax.Array, max_pivots: int = MAX_DUAL_PIVOTS) -> LPState:
+    """Warm solve for query x from a dual-feasible basis (any optimal basis of this site set)."""
+    return _dual_result(ss, _dual_run(ss, _dual_start(ss, st, x), x, max_pivots))
+
+
+def solve_dual_batch(ss: SiteSet, st: LPState, x: jax.Array, first_cap: int = 0,
+                     stages: tuple = ((2, 1), (4, 2), (8, 3), (16, 4)), last: int = 32) -> LPState:
+    """:func:`solve_dual` for a batch (leading axis B of ss, st, x), without lock-step waste.
+
+    Under vmap a ``while_loop`` runs until its slowest lane is done: in a closed loop a step
+    needs ~0.7 pivots on average but ~8-12 for the worst of a few thousand lanes, and a pivot
+    costs ~1 us per lane on XLA:CPU. So every lane gets ``first_cap`` pivots (0: just the
+    feasibility test, enough for ~70% of closed-loop steps); then, for each ``(div, cap)`` of
+    ``stages``, the unfinished lanes (gathered first) continue in a batch of ``B // div`` for
+    ``cap`` more pivots; whatever is left is finished ``B // last`` lanes at a time until no
+    lane is left (or all at once when more than four such rounds would be needed). The default
+    stages fit the pivot counts of closed loops with evolved plant controllers (28% of steps
+    pivot, 8% more than twice, 2% more than seven times, 0.5% more than nine): 3.1 us per
+    lane-step there against 5.5 for stages ((2, 1), (4, 2), (16, 4)) and last 64, and 10 for a
+    plain vmap (random controllers).
+
+    Every lane's result is :func:`solve_dual`'s for that lane alone, bit for bit (pivot counts
+    included): a stage resumes a lane's solver state exactly (:func:`_dual_run`), so which
+    stage finishes a lane, and hence the batch around it, changes nothing.
+    """
+    B = x.shape[0]
+
+    def todo(c):
+        return c.go & (c.st.pivots < MAX_DUAL_PIVOTS)
+
+    def run_for(cap):
+        def run(c, idx):
+            s, q = (ss, x) if idx is None else (take(ss, idx), x[idx])
+            return jax.vmap(_dual_run)(s, c, q, jnp.minimum(c.st.pivots + cap, MAX_DUAL_PIVOTS))
+
+        return run
+
+    c = jax.vmap(_dual_start)(ss, st, x)
+    c = run_for(first_cap)(c, None)
+    for div, cap in stages:
+        c = compact_round(c, todo(c), max(1, B // div), run_for(cap))
+    # Wild batches (diverging loops, random initial populations) can leave far more than
+    # B // last lanes: beyond four rounds' worth, all go at once.
+    c = finish_lanes(c, todo, max(1, B // last), 4, run_for(MAX_DUAL_PIVOTS))
+    return jax.vmap(_dual_result)(ss, c)
