@@ -17,8 +17,12 @@ robot's positions after a few steps differ in the last bits between a batch of 6
   loop rounds the same way).
 
 XLA reads ``XLA_FLAGS`` once, when jax first creates its CPU backend, so :func:`configure` must
-run before any array exists; it leaves every flag a user has set alone. What the settings cost
-(and what the fixed-order sums cost) is in ``benchmarks/RESULTS.md``.
+run before any array exists; it leaves every flag a user has set alone. It is the one place that
+sets ``XLA_FLAGS``: the commands, the benchmarks, the notebooks and the test suite call it. What
+the settings cost (and what the fixed-order sums cost) is in ``benchmarks/RESULTS.md``.
+
+:func:`compile_clock` sums the time jax spends compiling (tracing, lowering, XLA), for the
+experiments' summaries and the first-chunk line of ``evolve``'s progress.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from __future__ import annotations
 import os
 import warnings
 
-__all__ = ["DETERMINISTIC_FLAGS", "configure", "is_deterministic"]
+__all__ = ["DETERMINISTIC_FLAGS", "compile_clock", "configure", "is_deterministic"]
 
 DETERMINISTIC_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_max_isa=AVX")
 
@@ -40,17 +44,23 @@ def _name(flag: str) -> str:
     return flag.split("=", 1)[0].lstrip("-")
 
 
-def configure(devices: int | None = None, deterministic: bool = True) -> str:
+def configure(devices: int | str | None = None, deterministic: bool = True) -> str:
     """Adds rfvjax's settings to ``XLA_FLAGS`` (those the user has not set) and returns it.
 
     Args:
-      devices: host devices to force (``--xla_force_host_platform_device_count``); None: leave
-        the device count alone.
+      devices: host devices to force (``--xla_force_host_platform_device_count``): a number, or
+        ``"cores"`` for one per core (``os.cpu_count()``; batched runs are then sharded over the
+        cores, as XLA:CPU runs one program mostly on one core); None: leave the device count
+        alone.
       deterministic: add :data:`DETERMINISTIC_FLAGS`.
     """
     flags = os.environ.get("XLA_FLAGS", "").split()
     present = {_name(f) for f in flags}
     wanted = list(DETERMINISTIC_FLAGS) if deterministic else []
+    if devices == "cores":
+        devices = os.cpu_count() or 1
+    elif isinstance(devices, str):
+        raise ValueError(f"devices must be a number, 'cores' or None, got {devices!r}")
     if devices is not None:
         wanted.append(f"--xla_force_host_platform_device_count={int(devices)}")
     added = [f for f in wanted if _name(f) not in present]
@@ -80,3 +90,27 @@ def is_deterministic() -> bool:
     ``os.environ`` by hand after that is not detected)."""
     flags = os.environ.get("XLA_FLAGS", "").split()
     return not _LATE and all(f in flags for f in DETERMINISTIC_FLAGS)
+
+
+_COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                   "/jax/core/compile/backend_compile_duration")
+
+
+def compile_clock():
+    """Starts summing jax's compile-time events (tracing, lowering, XLA compilation); the
+    returned function stops the clock and gives the sum in seconds."""
+    import jax
+
+    total = [0.0]
+
+    def listen(name, secs, **_):
+        if name in _COMPILE_EVENTS:
+            total[0] += secs
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+
+    def stop():
+        jax.monitoring.unregister_event_duration_listener(listen)
+        return total[0]
+
+    return stop
