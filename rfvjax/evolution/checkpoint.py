@@ -2,7 +2,9 @@
 
 Written atomically (temporary file in the same folder, fsync, rename), read with
 ``allow_pickle=False`` and validated leaf by leaf against a template of the expected shapes and
-dtypes, so a file can neither run code nor be half-loaded.
+dtypes, so a file can neither run code nor be half-loaded. Every way a file can be wrong (not an
+``.npz``, truncated, another format or version, written for another configuration) raises
+:class:`CheckpointError`, whose message names the file and the fault; nothing is written then.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import jax
@@ -22,7 +25,7 @@ VERSION = 1
 
 
 class CheckpointError(ValueError):
-    pass
+    """A checkpoint file cannot be continued; the message starts with the file's path."""
 
 
 def _to_numpy(tree):
@@ -63,8 +66,11 @@ def save(path, carry, generation: int, history: dict | None = None, meta: dict |
         raise
 
 
-def load(path, template):
+def load(path, template, expect: dict | None = None):
     """Reads a checkpoint written for a carry shaped like ``template``.
+
+    ``expect``: settings the file's ``meta`` must hold with the same values (a missing one
+    counts as different), checked before the arrays so that the message names them.
 
     Returns (carry, generation, history, meta).
     """
@@ -72,19 +78,35 @@ def load(path, template):
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise CheckpointError(f"{path}: not a readable checkpoint ({e})") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise CheckpointError(f"{path}: not a readable checkpoint: truncated, or not an .npz file "
+                              f"({type(e).__name__}: {e})") from None
     if "header" not in data:
         raise CheckpointError(f"{path}: no header; not an rfvjax checkpoint")
     try:
         header = json.loads(data["header"].tobytes().decode())
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CheckpointError(f"{path}: corrupt header ({e})") from None
-    if header.get("format") != FORMAT or header.get("version") != VERSION:
-        raise CheckpointError(f"{path}: format {header.get('format')!r} v{header.get('version')!r}, "
-                              f"expected {FORMAT!r} v{VERSION}")
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        got = header.get("format") if isinstance(header, dict) else header
+        raise CheckpointError(f"{path}: format {got!r}, expected {FORMAT!r}; not an rfvjax checkpoint")
+    if header.get("version") != VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {header.get('version')!r}, this rfvjax reads version "
+                              f"{VERSION} only")
+    meta = header.get("meta", {})
+    diff = [k for k, v in (expect or {}).items() if not isinstance(meta, dict) or k not in meta or meta[k] != v]
+    if diff:
+        saved = ", ".join(f"{k}={meta.get(k) if isinstance(meta, dict) else None!r}" for k in diff)
+        wanted = ", ".join(f"{k}={expect[k]!r}" for k in diff)
+        raise CheckpointError(f"{path}: written with a different configuration ({saved}; this run has {wanted}); "
+                              "resume with the same settings, or write to another folder")
+    try:
+        generation, kinds = int(header["generation"]), list(header["key_impls"])
+        names = [str(k) for k in header.get("history", [])]
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: corrupt header ({type(e).__name__}: {e})") from None
     t_leaves, t_kinds, treedef = _to_numpy(template)
-    if header.get("n_leaves") != len(t_leaves):
+    if header.get("n_leaves") != len(t_leaves) or len(kinds) != len(t_leaves):
         raise CheckpointError(f"{path}: {header.get('n_leaves')} arrays, this run expects {len(t_leaves)} "
                               "(different configuration?)")
     leaves = []
@@ -94,8 +116,12 @@ def load(path, template):
             got = None if a is None else (a.shape, str(a.dtype))
             raise CheckpointError(f"{path}: array {i} is {got}, this run expects {(t.shape, str(t.dtype))} "
                                   "(different configuration?)")
-        if kind and header["key_impls"][i] != kind:
-            raise CheckpointError(f"{path}: array {i} holds {header['key_impls'][i]} keys, expected {kind}")
+        if kind and kinds[i] != kind:
+            raise CheckpointError(f"{path}: array {i} holds {kinds[i]} keys, expected {kind}")
         leaves.append(jax.random.wrap_key_data(a, impl=kind) if kind else a)
-    history = {k: data[f"history_{k}"] for k in header.get("history", []) if f"history_{k}" in data}
-    return jax.tree.unflatten(treedef, leaves), int(header["generation"]), history, header.get("meta", {})
+    history = {k: data[f"history_{k}"] for k in names if f"history_{k}" in data}
+    for k, v in history.items():
+        if v.ndim < 1 or v.shape[-1] != generation:
+            raise CheckpointError(f"{path}: history {k!r} has shape {v.shape}, expected {generation} generations "
+                                  "on its last axis (corrupt file?)")
+    return jax.tree.unflatten(treedef, leaves), generation, history, meta

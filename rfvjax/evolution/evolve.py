@@ -18,7 +18,7 @@ from rfvjax.evolution.finetune import FinetuneConfig, finetune
 from rfvjax.evolution.ga import GAConfig, GAParams, ask, default_params, init, revise, tell
 from rfvjax.ordered import first, twice
 
-__all__ = ["evolve", "make_chunk", "make_refine"]
+__all__ = ["evolve", "make_chunk", "make_refine", "per_device", "shard_runs"]
 
 
 def _key(key):
@@ -33,9 +33,11 @@ def _runs_mesh(devices: int):
     return jax.sharding.Mesh(np.array(jax.devices()[:devices]), ("runs",))
 
 
-def _per_device(fn, devices: int):
-    """``fn`` on each device's block of the leading runs axis (``shard_map``); ``fn`` itself
-    when there is one device."""
+def per_device(fn, devices: int):
+    """``fn`` on each device's block of the leading axis of its arguments and results
+    (``shard_map`` over the first ``devices`` devices, no collective); ``fn`` itself when there
+    is one device. The leading axis (runs, or individuals) must divide by ``devices``; put the
+    arguments there with :func:`shard_runs`."""
     if devices < 2:
         return fn
     spec = jax.sharding.PartitionSpec("runs")
@@ -95,7 +97,7 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
         # Runs are independent, so each device advances its own block of runs through the whole
         # chunk: no collective anywhere. Leaving ask/tell to the auto-partitioner (only the
         # fitness under shard_map) deadlocked XLA:CPU on the Khepera task (10 runs, 2 devices).
-        chunk = _per_device(chunk, devices)
+        chunk = per_device(chunk, devices)
     return jax.jit(chunk)
 
 
@@ -114,7 +116,7 @@ def make_refine(fitness_fn: Callable, config: GAConfig, ft: FinetuneConfig, runs
         return runs_block(state)
 
     if runs:
-        local = _per_device(local, devices)
+        local = per_device(local, devices)
 
     def refine(carry):
         state, params, key = carry
@@ -133,8 +135,9 @@ def _devices(runs, shard):
     return n if shard and runs and n > 1 and runs % n == 0 else 1
 
 
-def _shard(carry, devices):
-    """Shards the leading runs axis of every carry array over ``devices`` devices."""
+def shard_runs(carry, devices: int):
+    """Shards the leading axis of every array of ``carry`` over the first ``devices`` devices,
+    as :func:`per_device` expects (``carry`` itself when there is one device)."""
     if devices < 2:
         return carry
     sh = jax.sharding.NamedSharding(_runs_mesh(devices), jax.sharding.PartitionSpec("runs"))
@@ -188,25 +191,35 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
     ft_meta = None if finetune is None else dataclasses.asdict(finetune)
     meta = {"generations": generations, "runs": runs, "chunk": chunk, "pop_size": config.pop_size, "finetune": ft_meta}
     if checkpoint is not None and resume and Path(checkpoint).exists():
-        carry, done, history, saved = ckpt.load(checkpoint, carry)
-        if saved.get("chunk") != chunk or saved.get("runs") != runs or saved.get("finetune") != ft_meta:
-            raise ckpt.CheckpointError(
-                f"{checkpoint}: written with chunk={saved.get('chunk')}, runs={saved.get('runs')}, "
-                f"finetune={saved.get('finetune')}; resume needs the same (got chunk={chunk}, runs={runs}, "
-                f"finetune={ft_meta})")
+        expect = {"chunk": chunk, "runs": runs, "finetune": ft_meta, "pop_size": config.pop_size}
+        carry, done, history, _ = ckpt.load(checkpoint, carry, expect=expect)
         history = {k: list(np.moveaxis(v, -1, 0)) for k, v in history.items()}
     devices = _devices(runs, shard)
-    carry = _shard(carry, devices)
+    carry = shard_runs(carry, devices)
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=generations, initial=done, desc="generations", unit="gen")
+    first_chunk = True
     while done < generations:
         n = min(chunk, generations - done)
         if finetune is not None:  # chunks end where a fine-tuning is due
             n = min(n, finetune.every - done % finetune.every)
-        carry, metrics = make_chunk(fitness_fn, config, n, runs is not None, devices)(carry)
+        compiled = make_chunk.cache_info().misses
+        step = make_chunk(fitness_fn, config, n, runs is not None, devices)
+        clock = None
+        if bar is not None and first_chunk and make_chunk.cache_info().misses > compiled:
+            # A new chunk compiles before its first generation (minutes for closed-loop tasks):
+            # say so rather than leave the bar at 0 % with no word.
+            from rfvjax.xla import compile_clock
+
+            bar.write("compiling (first chunk)...")
+            clock = compile_clock()
+        carry, metrics = step(carry)
+        if clock is not None:
+            bar.write(f"compiled the first chunk in {clock():.0f} s")
+        first_chunk = False
         if finetune is not None:
             ft_gain = np.zeros(np.shape(metrics["best"]))
             if (done + n) % finetune.every == 0 or done + n == generations:
