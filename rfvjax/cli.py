@@ -77,7 +77,7 @@ def _scenarios(args) -> int:
     matplotlib.use("Agg")
     import numpy as np
 
-    from rfvjax.experiments._common import _savefig
+    from rfvjax.experiments.common import savefig
     from rfvjax.tasks.khepera import plot, policies, scenario, sim
 
     out = Path(args.out)
@@ -101,8 +101,8 @@ def _scenarios(args) -> int:
         turns = scenario.turns_taken(sc, tr["pose"][e, :, :2])
         print(f"| {name} | {fit[e]:.3f} | {'yes' if bumped[e] else 'no'} | {', '.join(str(t) for t in turns)} | "
               f"{', '.join(sc.turns)} |")
-        _savefig(plot.plot_scenario(sc, [tr["pose"][e]], labels=[args.policy], alive=[tr["alive"][e]]),
-                 out / f"{name}.png")
+        savefig(plot.plot_scenario(sc, [tr["pose"][e]], labels=[args.policy], alive=[tr["alive"][e]]),
+                out / f"{name}.png")
     print(f"wrote {'the scenario files and ' if not args.files else ''}one top-down PNG per scenario to {out}")
     return 0
 

@@ -7,7 +7,7 @@ all its runs batched in one program sharded over the devices: ``plain`` (the RFV
 ``eval_steps`` steps and writes to ``out``:
 
 * ``summary.json``: settings, per-run best fitness as the GA recorded it and re-evaluated alone
-  (see the comment in :func:`run`), statistics (mean / best / variance), turn
+  (see ``_reevaluate_alone``), statistics (mean / best / variance), turn
   accuracy on the held-out scenarios, the internal unit's correlation with "a lamp was seen
   since the last intersection", the arena's upper bound on fitness
   (:func:`rfvjax.tasks.khepera.sim.fitness_bound`), timings, versions and the paper's table;
@@ -26,17 +26,16 @@ Files are written atomically: an interrupted run leaves the previous complete fi
 from __future__ import annotations
 
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
 from rfvjax import xla
-from rfvjax.experiments._common import _atomic_write, _compile_clock, _savefig
+from rfvjax.experiments.common import (atomic_write, compile_clock, ga_settings, machine, markdown_table, savefig,
+                                       stats, versions)
 
-__all__ = ["run", "PAPER_TABLE2", "CONDITIONS", "lamp_flag", "semantics", "FULL", "REDUCED"]
+__all__ = ["run", "table2", "PAPER_TABLE2", "CONDITIONS", "lamp_flag", "semantics", "FULL", "REDUCED"]
 
 # The paper's Table 2: fitness over 10 runs of 200 generations (1 is best).
 PAPER_TABLE2 = {"RFV": {"mean": 0.7728, "best": 0.8723, "var": 0.0686},
@@ -75,12 +74,6 @@ def semantics(h, flag) -> float:
     return float(np.corrcoef(h, flag)[0, 1])
 
 
-def _stats(x) -> dict:
-    x = np.asarray(x, np.float64)
-    return {"mean": float(x.mean()), "median": float(np.median(x)), "best": float(x.max()), "worst": float(x.min()),
-            "var": float(x.var()), "std": float(x.std())}
-
-
 def _analyse(scs, tr, held_out) -> dict:
     """Turns and semantics of one controller from its recorded trajectories on ``scs``."""
     from rfvjax.tasks.khepera.turns import passages, turns_taken
@@ -101,29 +94,60 @@ def _analyse(scs, tr, held_out) -> dict:
             "semantics": semantics(np.concatenate(hs), np.concatenate(flags))}
 
 
-def _table(res: dict, runs: int, generations: int, bound: float) -> str:
-    lines = ["| condition | runs x generations | mean fitness | best | variance | held-out turns right (best ctrl) "
-             "| held-out turns right (all runs) | corr(y1, lamp seen) (best ctrl) |", "|---|---|---|---|---|---|---|---|"]
-    for name, v in PAPER_TABLE2.items():
-        lines.append(f"| {name} (paper) | 10 x 200 | {v['mean']:.4f} | {v['best']:.4f} | {v['var']:.4f} | | | |")
-    for cond, r in res.items():
-        s = r["fitness"]
-        lines.append(f"| **rfvjax {CONDITIONS[cond]}** | {runs} x {generations} | {s['mean']:.4f} | {s['best']:.4f} | "
-                     f"{s['var']:.4f} | {r['best_controller']['held_out_turns_correct']:.0%} | "
-                     f"{r['held_out_turns_correct_mean']:.0%} | {r['best_controller']['semantics']:.2f} |")
-    for cond, r in res.items():
-        a = r["fitness_alone"]
-        lines.append(f"| rfvjax {CONDITIONS[cond]}, each run's best re-evaluated alone | {runs} x {generations} | "
-                     f"{a['mean']:.4f} | {a['best']:.4f} | {a['var']:.4f} | | | |")
-    lines.append(f"| upper bound on this arena (full speed along the route, no proximity penalty) | | "
-                 f"{bound:.4f} | {bound:.4f} | | | | |")
-    return "\n".join(lines) + "\n"
+def table2(summaries, *, benchmark: bool = False) -> str:
+    """Table 2 in Markdown (no trailing newline): the paper's rows, then each summary's (what
+    :func:`run` returns, or a results folder's ``summary.json``), then the arena's upper bound.
+
+    The default is the experiment's ``table.md``: per condition the GA's figures with the best
+    controller's turns and semantics, then each condition's bests re-evaluated alone.
+    ``benchmark=True`` is the layout of ``python -m benchmarks.bench_khepera --protocol``, which
+    sets finished folders side by side: each condition's row followed by its re-evaluated row
+    (where the summary has one), with the wall time.
+    """
+    head = ["runs x gens" if benchmark else "runs x generations", "mean fitness", "best", "variance"]
+    what = ["held-out turns right{}best ctrl", "held-out turns right{}all runs", "corr(y1, lamp seen){}best ctrl"]
+    what = [w.format(", ") if benchmark else w.format(" (") + ")" for w in what]
+    wall = ["wall min"] if benchmark else []
+    header = ["method" if benchmark else "condition", *head, *what, *wall]
+    rows = [[f"{k} (paper)", "10 x 200", f"{v['mean']:.4f}", f"{v['best']:.4f}", f"{v['var']:.4f}", "", "", ""]
+            + [""] * len(wall) for k, v in PAPER_TABLE2.items()]
+    bounds = set()
+    for s in summaries:
+        pr = s["protocol"]
+        rxg = f"{pr['runs']} x {pr['generations']}"
+        bounds.add(f"{s['fitness_bound']['mean']:.4f}")
+        ours, alone = [], []
+        for cond, r in s["conditions"].items():
+            f, b = r["fitness"], r["best_controller"]
+            name = f"rfvjax {CONDITIONS[cond]}"
+            ours.append([name if benchmark else f"**{name}**", rxg, f"{f['mean']:.4f}", f"{f['best']:.4f}",
+                         f"{f['var']:.4f}", f"{b['held_out_turns_correct']:.0%}",
+                         f"{r['held_out_turns_correct_mean']:.0%}", f"{b['semantics']:.2f}"]
+                        + [f"{r['wall_time_s'] / 60:.1f}"] * len(wall))
+            a = r.get("fitness_alone")
+            alone.append(None if a is None else
+                         [f"{name}, each run's best re-evaluated alone", rxg, f"{a['mean']:.4f}", f"{a['best']:.4f}",
+                          f"{a['var']:.4f}", "", "", ""] + [""] * len(wall))
+        if benchmark:  # each condition's row and its re-evaluation together
+            rows += [row for pair in zip(ours, alone) for row in pair if row is not None]
+        else:
+            rows += ours + [row for row in alone if row is not None]
+    bound = " / ".join(sorted(bounds))
+    if benchmark:
+        rows.append(["upper bound on this arena (`sim.fitness_bound`)", "", bound, "", "", "", "", "", ""])
+    else:
+        rows.append(["upper bound on this arena (full speed along the route, no proximity penalty)", "", bound, bound,
+                     "", "", "", ""])
+    return markdown_table(header, rows, tight_blanks=not benchmark)
 
 
 def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int = REDUCED["generations"],
         seed: int = 0, pop_size: int = 50, chunk: int = 5, apriori=None, conditions=("plain", "apriori"),
         steps: int = 500, eval_steps: int = 800, resume: bool = False, progress: bool = True) -> dict:
     """Runs the protocol for each condition and writes the results folder; returns the summary.
+
+    The defaults are a reduced protocol (:data:`REDUCED`; :data:`FULL` is the paper's);
+    ``rfvjax khepera`` takes its own defaults from here.
 
     Args:
       apriori: rule file of the a-priori rules (default: the paper's Table 3, shipped).
@@ -140,13 +164,11 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     from rfvjax import rules
-    from rfvjax.controller import Controller
-    from rfvjax.evolution import GAConfig, evolve
+    from rfvjax.evolution import GAConfig
     from rfvjax.tasks import khepera as K
-    from rfvjax.tasks.khepera import plot, sim
+    from rfvjax.tasks.khepera import sim
     from rfvjax.tasks.khepera.maze import HELD_OUT, TRAIN, family
 
     out = Path(out)
@@ -162,7 +184,56 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     print(f"Khepera light-signal task: {', '.join(conditions)}; {runs} runs x {generations} generations, "
           f"population {pop_size}, {len(train)} scenarios x {steps} steps, on {len(jax.devices())} "
           f"{jax.devices()[0].platform} device(s); results go to {out.resolve()}")
-    compile_s = _compile_clock()
+    compile_s = compile_clock()
+    res, best, curves, walls = _protocol(out, fitness, config, conditions, apriori_ctrl, seed=seed, runs=runs,
+                                         generations=generations, chunk=chunk, resume=resume, progress=progress)
+    _reevaluate_alone(fitness, best, res, conditions, runs)
+    ev, tr = _evaluate_all(spec, everything, best, conditions, eval_steps)
+    compile_s = compile_s()
+    _analyse_conditions(res, ev, tr, everything, HELD_OUT, conditions, runs)
+    for cond in conditions:
+        i = res[cond]["best_run"]
+        rules.save(out / f"best_{cond}.json", spec, jax.tree.map(lambda a: a[i], best[cond]), names=NAMES,
+                   description=f"best of {runs} runs x {generations} generations ({CONDITIONS[cond]}), run {i}; "
+                               f"training fitness {res[cond]['fitness_alone_per_run'][i]:.4f} alone, "
+                               f"{res[cond]['fitness_per_run'][i]:.4f} in the GA")
+    _figures(out, res, curves, tr, everything, conditions, runs=runs, generations=generations, eval_steps=eval_steps)
+    protocol = {"runs": runs, "generations": generations, "pop_size": pop_size, "seed": seed, **ga_settings(config),
+                "capacity": spec.capacity, "init_rules": list(config.init_rules), "train": list(TRAIN),
+                "held_out": list(HELD_OUT), "steps": steps, "eval_steps": eval_steps,
+                "apriori_rules": str(apriori_path) if "apriori" in conditions else None,
+                "full_protocol": runs == FULL["runs"] and generations == FULL["generations"] and pop_size == 50}
+    summary = _summary(protocol, res, bound, walls, compile_s)
+    atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    table = table2([summary]) + "\n"
+    atomic_write(out / "table.md", table)
+    print(table)
+    print(f"wall time {summary['wall_time_s']:.0f} s (compiling {compile_s:.0f} s); wrote {out / 'summary.json'}, "
+          f"table.md, {', '.join(f'best_{c}.json' for c in conditions)}, fitness_curves.png, trajectory.png, "
+          f"internal_unit.png")
+    return summary
+
+
+def _summary(protocol, res, bound, walls, compile_s) -> dict:
+    return {
+        "protocol": protocol,
+        "conditions": res,
+        "fitness_bound": {"mean": float(bound.mean()), "per_scenario": dict(zip(protocol["train"], bound.tolist()))},
+        "wall_time_s": sum(walls.values()),
+        "compile_time_s": compile_s,
+        "paper_table2": PAPER_TABLE2,
+        "machine": machine(),
+        "versions": versions("jax", "jaxlib", "numpy", "mujoco", "mujoco-mjx"),
+    }
+
+
+def _protocol(out, fitness, config, conditions, apriori, *, seed, runs, generations, chunk, resume, progress):
+    """The GA runs of each condition, checkpointed in ``out``: per condition its results so far,
+    its runs' best controllers, best-so-far curves (runs, generations) and wall seconds."""
+    import jax
+
+    from rfvjax.evolution import evolve
+
     res, best, curves, walls = {}, {}, {}, {}
     for k, cond in enumerate(conditions):
         t0 = time.perf_counter()
@@ -171,41 +242,60 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         # Each condition has its own key, whichever conditions this call runs.
         ckey = jax.random.fold_in(jax.random.key(seed), list(CONDITIONS).index(cond))
         state, hist = evolve(ckey, fitness, config, generations=generations,
-                             runs=runs, chunk=chunk, apriori=apriori_ctrl if cond == "apriori" else None,
+                             runs=runs, chunk=chunk, apriori=apriori if cond == "apriori" else None,
                              checkpoint=out / f"checkpoint_{cond}.npz", resume=resume, progress=progress)
         walls[cond] = time.perf_counter() - t0
         fit = np.asarray(state.best_fitness, np.float64)
-        res[cond] = {"fitness": _stats(fit), "fitness_per_run": fit.tolist(),
-                     "fitness_generation0": _stats(np.asarray(hist["best"])[:, 0]), "wall_time_s": walls[cond],
-                     "rules_per_run": np.asarray(state.best.active).sum(1).tolist()}
+        res[cond] = {"fitness": stats(fit, maximize=True), "fitness_per_run": fit.tolist(),
+                     "fitness_generation0": stats(np.asarray(hist["best"])[:, 0], maximize=True),
+                     "wall_time_s": walls[cond], "rules_per_run": np.asarray(state.best.active).sum(1).tolist()}
         best[cond] = state.best
         curves[cond] = np.maximum.accumulate(np.asarray(hist["best"], np.float64), axis=1)
+    return res, best, curves, walls
 
-    # The GA's figures come from evaluations in batches of the whole population. A robot grazing
-    # a wall turns a rounding difference into a bump or none, so if rounding depended on the
-    # batch a selected best could owe its fitness to luck. Evaluations are batch-invariant
-    # (rfvjax.ordered, rfvjax.xla), so each best re-evaluated alone (P = 1) must score exactly
-    # what the GA recorded: checked here, on every run, and reported.
+
+def _reevaluate_alone(fitness, best, res, conditions, runs) -> None:
+    """Adds to ``res`` each run's best re-evaluated alone, and whether it scores the GA's figure.
+
+    The GA's figures come from evaluations in batches of the whole population. A robot grazing
+    a wall turns a rounding difference into a bump or none, so if rounding depended on the
+    batch a selected best could owe its fitness to luck. Evaluations are batch-invariant
+    (rfvjax.ordered, rfvjax.xla), so each best re-evaluated alone (P = 1) must score exactly
+    what the GA recorded: checked here, on every run, and reported.
+    """
+    import jax
+
     alone = jax.jit(fitness)
     for cond in conditions:
         fa = np.array([float(alone(jax.tree.map(lambda a: a[k:k + 1], best[cond]))[0]) for k in range(runs)])
         same = bool(np.array_equal(fa, np.asarray(res[cond]["fitness_per_run"], fa.dtype)))
-        res[cond].update({"fitness_alone": _stats(fa), "fitness_alone_per_run": fa.tolist(),
+        res[cond].update({"fitness_alone": stats(fa, maximize=True), "fitness_alone_per_run": fa.tolist(),
                           "alone_equals_ga": same})
         if not same:
             print(f"warning: {CONDITIONS[cond]}: a best re-evaluated alone scores differently from the GA's record "
                   f"(is XLA_FLAGS missing {' '.join(xla.DETERMINISTIC_FLAGS)}?)")
 
-    # Every run's best controller on all eight scenarios for eval_steps steps, in one batch.
+
+def _evaluate_all(spec, everything, best, conditions, eval_steps):
+    """Every run's best controller on all scenarios for ``eval_steps`` steps, in one batch
+    (condition by condition, run by run): the evaluation and its trajectories as numpy arrays."""
+    import jax
+
+    from rfvjax.controller import Controller
+    from rfvjax.tasks.khepera import sim
+
     pop = jax.tree.map(lambda *a: np.concatenate(a), *[best[c] for c in conditions])
     pop = Controller(*(jax.numpy.asarray(a) for a in pop))
     ev = sim.evaluate_jit(sim.make_world(everything), spec, pop, sim.TaskConfig(steps=eval_steps), record=True)
-    tr = jax.tree.map(np.asarray, ev.trajectory)
-    compile_s = compile_s()
+    return ev, jax.tree.map(np.asarray, ev.trajectory)
+
+
+def _analyse_conditions(res, ev, tr, everything, held_out, conditions, runs) -> None:
+    """Adds to ``res`` the turns and semantics of every run's best, and picks each condition's
+    best controller: the one that is best when run alone, not the luckiest in a batch."""
     for k, cond in enumerate(conditions):
         rows = range(k * runs, (k + 1) * runs)
-        analyses = [_analyse(everything, {n: tr[n][i] for n in tr}, HELD_OUT) for i in rows]
-        # The best controller is the one that is best when run alone, not the luckiest in a batch.
+        analyses = [_analyse(everything, {n: tr[n][i] for n in tr}, held_out) for i in rows]
         i = int(np.argmax(res[cond]["fitness_alone_per_run"]))
         res[cond].update({
             "best_run": i, "best_controller": analyses[i],
@@ -213,13 +303,15 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
             "semantics_per_run": [a["semantics"] for a in analyses],
             "fitness_all_scenarios_best": float(ev.per_scenario[k * runs + i].mean()),
         })
-        ctrl = jax.tree.map(lambda a: a[i], best[cond])
-        rules.save(out / f"best_{cond}.json", spec, ctrl, names=NAMES,
-                   description=f"best of {runs} runs x {generations} generations ({CONDITIONS[cond]}), run {i}; "
-                               f"training fitness {res[cond]['fitness_alone_per_run'][i]:.4f} alone, "
-                               f"{res[cond]['fitness_per_run'][i]:.4f} in the GA")
 
-    # Figures.
+
+def _figures(out, res, curves, tr, everything, conditions, *, runs, generations, eval_steps) -> None:
+    """``fitness_curves.png``, and the best controllers' ``trajectory.png`` and ``internal_unit.png``
+    on :data:`FIGURE_SCENARIO`."""
+    import matplotlib.pyplot as plt
+
+    from rfvjax.tasks.khepera import plot
+
     fig, ax = plt.subplots(figsize=(7, 4))
     g = np.arange(1, generations + 1)
     for cond in conditions:
@@ -230,7 +322,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
                    label=f"paper {CONDITIONS[cond]} mean")
     ax.set(xlabel="generation", ylabel="best fitness so far", ylim=(0, 1), title="Khepera light-signal task")
     ax.legend(fontsize=8)
-    _savefig(fig, out / "fitness_curves.png")
+    savefig(fig, out / "fitness_curves.png")
 
     e = [sc.name for sc in everything].index(FIGURE_SCENARIO)
     sc = everything[e]
@@ -238,7 +330,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     fig = plot.plot_scenario(sc, [tr["pose"][r, e, :, :2] for r in rows], labels=[CONDITIONS[c] for c in conditions],
                              alive=[tr["alive"][r, e] for r in rows],
                              title=f"best controllers on held-out scenario {sc.name}, {eval_steps} steps")
-    _savefig(fig, out / "trajectory.png")
+    savefig(fig, out / "trajectory.png")
     fig, axes = plt.subplots(len(conditions), 1, figsize=(8, 2.6 * len(conditions)), squeeze=False)
     for ax, c, r in zip(axes[:, 0], conditions, rows):
         leaves = res[c]["best_controller"]["scenarios"][sc.name]["leaves"]
@@ -246,32 +338,4 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
                            ax=ax, title=f"{CONDITIONS[c]}: internal unit on {sc.name} (corr. with 'lamp seen' "
                                         f"{res[c]['best_controller']['semantics']:.2f} over held-out scenarios)")
     fig.tight_layout()
-    _savefig(fig, out / "internal_unit.png")
-
-    import importlib.metadata as md
-
-    summary = {
-        "protocol": {"runs": runs, "generations": generations, "pop_size": pop_size, "seed": seed,
-                     "p_crossover": 0.8, "p_mutation": 0.3, "p_add": 0.1, "p_delete": 0.1,
-                     "tournament_size": config.tournament_size, "elites": config.elites, "capacity": spec.capacity,
-                     "init_rules": list(config.init_rules), "train": list(TRAIN),
-                     "held_out": list(HELD_OUT), "steps": steps, "eval_steps": eval_steps,
-                     "apriori_rules": str(apriori_path) if "apriori" in conditions else None,
-                     "full_protocol": runs == FULL["runs"] and generations == FULL["generations"] and pop_size == 50},
-        "conditions": res,
-        "fitness_bound": {"mean": float(bound.mean()), "per_scenario": dict(zip(TRAIN, bound.tolist()))},
-        "wall_time_s": sum(walls.values()),
-        "compile_time_s": compile_s,
-        "paper_table2": PAPER_TABLE2,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                    "devices": [str(d) for d in jax.devices()]},
-        "versions": {p: md.version(p) for p in ("jax", "jaxlib", "numpy", "mujoco", "mujoco-mjx")},
-    }
-    _atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    table = _table(res, runs, generations, float(bound.mean()))
-    _atomic_write(out / "table.md", table)
-    print(table)
-    print(f"wall time {summary['wall_time_s']:.0f} s (compiling {compile_s:.0f} s); wrote {out / 'summary.json'}, "
-          f"table.md, {', '.join(f'best_{c}.json' for c in conditions)}, fitness_curves.png, trajectory.png, "
-          f"internal_unit.png")
-    return summary
+    savefig(fig, out / "internal_unit.png")

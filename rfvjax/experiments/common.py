@@ -1,0 +1,76 @@
+"""What the experiments share: result files, figures, compile-time accounting, statistics over
+runs, the GA settings their summaries record, Markdown tables and the machine they ran on."""
+
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from rfvjax._jsonio import atomic_write  # temporary file, fsync, rename
+from rfvjax.xla import compile_clock
+
+__all__ = ["atomic_write", "compile_clock", "ga_settings", "machine", "markdown_table", "savefig", "stats",
+           "versions"]
+
+
+def savefig(fig, path: Path) -> None:
+    """Writes ``fig`` as a PNG atomically (temporary file, then rename) and closes it."""
+    import matplotlib.pyplot as plt
+
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def stats(x, *, maximize: bool) -> dict:
+    """Mean, median, best, worst, variance and standard deviation of one value per run (float64).
+
+    ``maximize`` says which end is best: True for a fitness (the Khepera task), False for an
+    error (the plant's RMS).
+    """
+    x = np.asarray(x, np.float64)
+    best, worst = (x.max(), x.min()) if maximize else (x.min(), x.max())
+    return {"mean": float(x.mean()), "median": float(np.median(x)), "best": float(best), "worst": float(worst),
+            "var": float(x.var()), "std": float(x.std())}
+
+
+def ga_settings(config, params=None) -> dict:
+    """The GA's rates (``params``, default :func:`rfvjax.evolution.default_params`) and the
+    selection settings of ``config`` (a :class:`~rfvjax.evolution.GAConfig`), as a summary
+    records them. Rates are written at their own precision (0.8, not float32's 0.800000011920929)."""
+    from rfvjax.evolution import default_params
+
+    params = default_params() if params is None else params
+    rates = {k: float(np.format_float_positional(np.asarray(getattr(params, k))[()]))
+             for k in params._fields if k.startswith("p_")}
+    return {**rates, "tournament_size": config.tournament_size, "elites": config.elites}
+
+
+def markdown_table(header, rows, *, tight_blanks: bool = False) -> str:
+    """A Markdown table (no trailing newline): the header, its rule, one line per row.
+
+    ``tight_blanks`` writes an empty cell as ``| |`` instead of ``|  |``.
+    """
+
+    def line(cells):
+        return "|" + "|".join(" " if tight_blanks and str(c) == "" else f" {c} " for c in cells) + "|"
+
+    return "\n".join([line(header), "|" + "---|" * len(header)] + [line(r) for r in rows])
+
+
+def machine() -> dict:
+    """The platform, core count and jax devices, for a summary."""
+    import jax
+
+    return {"platform": platform.platform(), "cpus": os.cpu_count(), "devices": [str(d) for d in jax.devices()]}
+
+
+def versions(*packages: str) -> dict:
+    """Installed versions of ``packages``, for a summary."""
+    import importlib.metadata as md
+
+    return {p: md.version(p) for p in packages}

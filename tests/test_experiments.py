@@ -1,0 +1,88 @@
+"""What the experiments share (rfvjax.experiments.common), their tables, and evolve's word on
+the first chunk's compilation."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rfvjax import ControllerSpec
+from rfvjax.evolution import GAConfig, default_params, evolve
+from rfvjax.experiments import common, khepera, plant
+
+
+def test_stats_know_which_end_is_best():
+    x = [0.3, 0.1, 0.2, 0.6]
+    lo, hi = common.stats(x, maximize=False), common.stats(x, maximize=True)
+    assert list(lo) == ["mean", "median", "best", "worst", "var", "std"]
+    assert (lo["best"], lo["worst"], hi["best"], hi["worst"]) == (0.1, 0.6, 0.6, 0.1)
+    assert lo["mean"] == hi["mean"] == float(np.mean(np.asarray(x, np.float64)))
+    assert lo["median"] == 0.25 and lo["std"] == pytest.approx(np.sqrt(lo["var"]))
+
+
+def test_ga_settings_are_the_engines():
+    config = GAConfig(SPEC, pop_size=8, tournament_size=3, elites=2, init_rules=(2, 4))
+    s = common.ga_settings(config)
+    assert s == {"p_crossover": 0.8, "p_mutation": 0.3, "p_add": 0.1, "p_delete": 0.1, "tournament_size": 3,
+                 "elites": 2}
+    p = default_params()
+    for k in ("p_crossover", "p_mutation", "p_add", "p_delete"):
+        assert np.float32(s[k]) == np.asarray(getattr(p, k))
+    assert common.ga_settings(config, p._replace(p_add=jnp.float32(0.25)))["p_add"] == 0.25
+
+
+def test_markdown_table():
+    assert common.markdown_table(["a", "b"], [["x", ""], [1, "y"]]) == "| a | b |\n|---|---|\n| x |  |\n| 1 | y |"
+    assert common.markdown_table(["a", "b"], [["", ""]], tight_blanks=True) == "| a | b |\n|---|---|\n| | |"
+
+
+def _plant_summary(**kw):
+    s = {"method": "rfvjax GA", "protocol": {"runs": 2, "generations": 4}, "finetune": None, "best_rms_held_out": 0.5,
+         "wall_time_s": 90.0, "rms": {"mean": 0.125, "median": 0.12, "best": 0.1, "worst": 0.15, "std": 0.025}}
+    return {**s, **kw}
+
+
+def test_table1_layouts():
+    rows = plant.table1([_plant_summary()]).splitlines()
+    assert rows[0] == "| method | runs x generations | mean RMS | median | best | worst | std |"
+    assert rows[4] == "| RFV (paper) | 50 x 1200 | 0.0775 | | 0.0235 | | |"
+    assert rows[5] == "| **rfvjax GA** | 2 x 4 | 0.1250 | 0.1200 | 0.1000 | 0.1500 | 0.0250 |"
+    ft = {"every": 3, "steps": 4, "top": 2, "learning_rate": 0.01}
+    rows = plant.table1([_plant_summary(), _plant_summary(method="rfvjax GA + fine-tuning", finetune=ft)],
+                        benchmark=True).splitlines()
+    assert rows[4] == "| RFV (paper) | 50 x 1200 | 0.0775 |  | 0.0235 |  |  |  |"
+    assert rows[5] == "| rfvjax GA | 2 x 4 | 0.1250 | 0.1200 | 0.1000 | 0.1500 | 0.5000 | 1.5 |"
+    assert rows[6].startswith("| rfvjax GA + fine-tuning (every 3, 4 Adam steps, top 2, lr 0.01) | 2 x 4 |")
+
+
+def test_table2_experiment_layout():
+    cond = {"fitness": {"mean": 0.25, "best": 0.3, "var": 0.001}, "fitness_alone": {"mean": 0.2, "best": 0.29,
+                                                                                     "var": 0.002},
+            "held_out_turns_correct_mean": 0.5, "best_controller": {"held_out_turns_correct": 2 / 3, "semantics": 0.42},
+            "wall_time_s": 60.0}
+    s = {"protocol": {"runs": 3, "generations": 5}, "fitness_bound": {"mean": 0.8296},
+         "conditions": {"plain": cond, "apriori": cond}}
+    rows = khepera.table2([s]).splitlines()
+    assert rows[2] == "| RFV (paper) | 10 x 200 | 0.7728 | 0.8723 | 0.0686 | | | |"
+    assert rows[4] == "| **rfvjax RFV** | 3 x 5 | 0.2500 | 0.3000 | 0.0010 | 67% | 50% | 0.42 |"
+    assert rows[5].startswith("| **rfvjax RFV + a-priori** |")
+    assert rows[6] == "| rfvjax RFV, each run's best re-evaluated alone | 3 x 5 | 0.2000 | 0.2900 | 0.0020 | | | |"
+    assert rows[8] == ("| upper bound on this arena (full speed along the route, no proximity penalty) | | 0.8296 | "
+                       "0.8296 | | | | |")
+
+
+SPEC = ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=4)
+
+
+@pytest.mark.parametrize("progress", [True, False])
+def test_evolve_says_when_the_first_chunk_compiles(progress, capsys):
+    def fitness(pop):  # a new function each time: a chunk not compiled yet
+        return jnp.sum(jnp.where(pop.active[..., None, None], pop.coeffs, 0.0) ** 2, axis=(1, 2, 3))
+
+    config = GAConfig(SPEC, pop_size=4, init_rules=(2, 4))
+    evolve(0, fitness, config, generations=2, chunk=1, progress=progress)
+    out = capsys.readouterr().out
+    assert ("compiling (first chunk)..." in out) == progress
+    assert ("compiled the first chunk in" in out) == progress
+    assert out.count("compiling") <= 1
+    evolve(1, fitness, config, generations=2, chunk=1, progress=progress)  # compiled already: no word
+    assert "compiling" not in capsys.readouterr().out
