@@ -12,9 +12,9 @@ RESULTS = Path(__file__).with_name("RESULTS.md")
 
 
 def table(header, rows) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(lines)
+    from rfvjax.experiments.common import markdown_table
+
+    return markdown_table(header, rows)
 
 
 def median_time(fn, repeats: int) -> float:

@@ -26,7 +26,7 @@ import os
 from rfvjax import xla  # noqa: E402  (no backend yet)
 
 # The commands' settings (rfvjax.xla); RFVJAX_XLA_DEFAULTS=1 measures without the determinism flags.
-xla.configure(devices=os.cpu_count() or 1, deterministic=not os.environ.get("RFVJAX_XLA_DEFAULTS"))
+xla.configure(devices="cores", deterministic=not os.environ.get("RFVJAX_XLA_DEFAULTS"))
 
 import argparse  # noqa: E402
 import time  # noqa: E402
@@ -115,6 +115,7 @@ def run(P=50, steps=500, repeats=3, native_repeats=1):
     import jax.numpy as jnp
     from mujoco import mjx
 
+    from rfvjax.evolution import per_device, shard_runs
     from rfvjax.tasks.khepera import policies, scenario, sim
 
     scs = scenario.family(scenario.TRAIN)
@@ -152,14 +153,10 @@ def run(P=50, steps=500, repeats=3, native_repeats=1):
     f1 = jax.jit(lambda p: sim.evaluate(world, spec, p, config).fitness)
     row, full = timed("rfvjax MJX, 1 device", f1, pop)
     rows.append(row)
-    devices = jax.devices()
-    if len(devices) > 1 and P % len(devices) == 0:
-        mesh = jax.sharding.Mesh(np.array(devices), ("pop",))
-        ps = jax.sharding.PartitionSpec("pop")
-        fs = jax.jit(jax.shard_map(lambda p: sim.evaluate(world, spec, p, config).fitness, mesh=mesh, in_specs=ps,
-                                   out_specs=ps, check_vma=False))
-        row, _ = timed(f"rfvjax MJX, population sharded over {len(devices)} devices", fs,
-                       jax.device_put(pop, jax.sharding.NamedSharding(mesh, ps)))
+    devices = len(jax.devices())
+    if devices > 1 and P % devices == 0:
+        fs = jax.jit(per_device(lambda p: sim.evaluate(world, spec, p, config).fitness, devices))
+        row, _ = timed(f"rfvjax MJX, population sharded over {devices} devices", fs, shard_runs(pop, devices))
         rows.append(row)
 
     # Profile (1 device): physics alone, physics + sensors, full loop.
@@ -190,40 +187,22 @@ def run(P=50, steps=500, repeats=3, native_repeats=1):
 
 
 def protocol_table(paths) -> str:
-    """Table 2 rows from ``rfvjax khepera`` results folders (their summary.json), paper first."""
+    """Table 2 from ``rfvjax khepera`` results folders (their summary.json), paper first."""
     import json
     from pathlib import Path
 
-    from rfvjax.experiments.khepera import CONDITIONS, PAPER_TABLE2
+    from rfvjax.experiments.khepera import table2
 
-    rows = [[f"{k} (paper)", "10 x 200", f"{v['mean']:.4f}", f"{v['best']:.4f}", f"{v['var']:.4f}", "", "", "", ""]
-            for k, v in PAPER_TABLE2.items()]
-    bounds = set()
+    summaries = []
     for p in paths:
         s = json.loads((Path(p) / "summary.json").read_text())
-        pr = s["protocol"]
-        if "fitness_bound" in s:
-            bound = s["fitness_bound"]["mean"]
-        else:  # a folder written before the bound was in the summary: it depends only on the protocol
-            from rfvjax.tasks.khepera import scenario, sim
+        if "fitness_bound" not in s:  # a folder written before the bound was in the summary: it depends only on
+            from rfvjax.tasks.khepera import scenario, sim  # the protocol
 
-            bound = float(sim.fitness_bound(scenario.family(pr["train"]), pr["steps"]).mean())
-        bounds.add(f"{bound:.4f}")
-        for cond, r in s["conditions"].items():
-            f = r["fitness"]
-            rows.append([f"rfvjax {CONDITIONS[cond]}", f"{pr['runs']} x {pr['generations']}", f"{f['mean']:.4f}",
-                         f"{f['best']:.4f}", f"{f['var']:.4f}", f"{r['best_controller']['held_out_turns_correct']:.0%}",
-                         f"{r['held_out_turns_correct_mean']:.0%}", f"{r['best_controller']['semantics']:.2f}",
-                         f"{r['wall_time_s'] / 60:.1f}"])
-            if "fitness_alone" in r:
-                a = r["fitness_alone"]
-                rows.append([f"rfvjax {CONDITIONS[cond]}, each run's best re-evaluated alone",
-                             f"{pr['runs']} x {pr['generations']}", f"{a['mean']:.4f}", f"{a['best']:.4f}",
-                             f"{a['var']:.4f}", "", "", "", ""])
-    rows.append(["upper bound on this arena (`sim.fitness_bound`)", "", " / ".join(sorted(bounds)), "", "", "", "", "",
-                 ""])
-    return table(["method", "runs x gens", "mean fitness", "best", "variance", "held-out turns right, best ctrl",
-                  "held-out turns right, all runs", "corr(y1, lamp seen), best ctrl", "wall min"], rows)
+            pr = s["protocol"]
+            s["fitness_bound"] = {"mean": float(sim.fitness_bound(scenario.family(pr["train"]), pr["steps"]).mean())}
+        summaries.append(s)
+    return table2(summaries, benchmark=True)
 
 
 def main(argv=None):

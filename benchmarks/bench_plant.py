@@ -20,7 +20,7 @@ import os
 from rfvjax import xla  # noqa: E402  (no backend yet)
 
 # The commands' settings (rfvjax.xla); RFVJAX_XLA_DEFAULTS=1 measures without the determinism flags.
-xla.configure(devices=os.cpu_count() or 1, deterministic=not os.environ.get("RFVJAX_XLA_DEFAULTS"))
+xla.configure(devices="cores", deterministic=not os.environ.get("RFVJAX_XLA_DEFAULTS"))
 
 import argparse  # noqa: E402
 import time  # noqa: E402
@@ -52,6 +52,7 @@ def run(repeats=5, baseline_controllers=50):
     import jax.numpy as jnp
 
     from rfvjax.controller import Controller
+    from rfvjax.evolution import per_device, shard_runs
     from rfvjax.tasks import plant
 
     spec = plant.make_spec()
@@ -73,14 +74,9 @@ def run(repeats=5, baseline_controllers=50):
     for label, R in (("rfvjax, one population (1 device)", 1), ("rfvjax, 50 runs x 50 sharded", 50)):
         P = 50 * R
         pop = to_ctrl(*population(rng, P))
-        devices = jax.devices() if R > 1 else jax.devices()[:1]
-        if len(devices) > 1 and R % len(devices) == 0:
-            mesh = jax.sharding.Mesh(np.array(devices), ("runs",))
-            spec_p = jax.sharding.PartitionSpec("runs")
-            f = jax.jit(jax.shard_map(fit, mesh=mesh, in_specs=spec_p, out_specs=spec_p, check_vma=False))
-            pop = jax.device_put(pop, jax.sharding.NamedSharding(mesh, spec_p))
-        else:
-            f = jax.jit(fit)
+        devices = len(jax.devices()) if R > 1 and R % len(jax.devices()) == 0 else 1
+        f = jax.jit(per_device(fit, devices))  # as evolve shards its runs
+        pop = shard_runs(pop, devices)
         t0 = time.perf_counter()
         jax.block_until_ready(f(pop))
         compile_s = time.perf_counter() - t0
@@ -91,24 +87,12 @@ def run(repeats=5, baseline_controllers=50):
 
 
 def protocol_table(paths) -> str:
-    """Table 1 rows from ``rfvjax plant`` results folders (their summary.json), paper first."""
+    """Table 1 from ``rfvjax plant`` results folders (their summary.json), paper first."""
     import json
 
-    from rfvjax.tasks.plant import PAPER_TABLE1
+    from rfvjax.experiments.plant import table1
 
-    rows = [[f"{k} (paper)", "50 x 1200", f"{v['mean']:.4f}", "", f"{v['best']:.4f}", "", "", ""]
-            for k, v in PAPER_TABLE1.items()]
-    for p in paths:
-        s = json.loads((Path(p) / "summary.json").read_text())
-        r, pr = s["rms"], s["protocol"]
-        ft = s["finetune"]
-        label = s["method"] + (f" (every {ft['every']}, {ft['steps']} Adam steps, top {ft['top']}, lr {ft['learning_rate']})"
-                               if ft else "")
-        rows.append([label, f"{pr['runs']} x {pr['generations']}", f"{r['mean']:.4f}", f"{r['median']:.4f}",
-                     f"{r['best']:.4f}", f"{r['worst']:.4f}", f"{s['best_rms_held_out']:.4f}",
-                     f"{s['wall_time_s'] / 60:.1f}"])
-    return table(["method", "runs x gens", "mean RMS", "median", "best", "worst", "best, held-out ref.",
-                  "wall min"], rows)
+    return table1([json.loads((Path(p) / "summary.json").read_text()) for p in paths], benchmark=True)
 
 
 def main(argv=None):
