@@ -35,8 +35,8 @@ import numpy as np
 from rfvjax import delaunay
 from rfvjax.ordered import first, matvec, twice, vecmat
 
-__all__ = ["ControllerSpec", "Controller", "InferenceState", "prepare", "init_state", "step", "refresh", "closed_loop", "population_closed_loop", "rollout",
-           "empty", "normalize_inputs"]
+__all__ = ["ControllerSpec", "Controller", "InferenceState", "prepare", "init_state", "step", "refresh", "closed_loop",
+           "population_closed_loop", "rollout", "empty", "normalize_inputs"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,13 +128,6 @@ def prepare(spec: ControllerSpec, ctrl: Controller) -> delaunay.SiteSet:
     return delaunay.build(ctrl.sites, ctrl.active)
 
 
-def _outputs(spec, ctrl, ss, lp, I):
-    mu = delaunay.weights(ss, jax.lax.stop_gradient(lp), I)
-    rule_out = ctrl.coeffs[..., 0] + matvec(ctrl.coeffs[..., 1:], I)
-    O = vecmat(mu, rule_out)
-    return O[: spec.n_outputs], O[spec.n_outputs:]
-
-
 def init_state(spec: ControllerSpec, ctrl: Controller, ss: delaunay.SiteSet, x0: jax.Array,
                h0: jax.Array | None = None) -> InferenceState:
     """Cold-solves the first query so that :func:`step` can warm-start from it."""
@@ -143,29 +136,35 @@ def init_state(spec: ControllerSpec, ctrl: Controller, ss: delaunay.SiteSet, x0:
     return InferenceState(h=h0, lp=lp)
 
 
-def step(spec: ControllerSpec, ctrl: Controller, ss: delaunay.SiteSet, state: InferenceState, x: jax.Array):
-    """One inference step: returns (y (m,), new state with h' (r,)), paper eqs. 2-5."""
-    I = normalize_inputs(spec, x, state.h)
-    # The basis search is discrete: gradients flow through the weights alone (see delaunay.weights).
-    lp = delaunay.solve_dual(ss, state.lp, jax.lax.stop_gradient(I))
-    y, h_next = _outputs(spec, ctrl, ss, lp, I)
-    return y, InferenceState(h=h_next, lp=lp)
-
-
-def refresh(ss: delaunay.SiteSet, state: InferenceState, spec: ControllerSpec, x: jax.Array) -> InferenceState:
-    """Rebuilds the warm-start basis from scratch (call every few dozen steps in long loops)."""
-    I = normalize_inputs(spec, x, state.h)
-    return state._replace(lp=delaunay.refactor(ss, state.lp.basis, I))
-
-
-def _basic_outputs(spec, G, ss, lp, I):
-    """Outputs from the n + 1 basic rules only (``G`` = :func:`delaunay.grouped` coefficients);
-    equal to :func:`_outputs`, which weighs all K rules."""
+def _outputs(spec, G, ss, lp, I):
+    """Outputs (y (m,), h' (r,)) from the n + 1 rules of the basis ``lp`` only, ``G`` being the
+    duplicate-grouped coefficients (:func:`delaunay.grouped`): the rules outside the simplex
+    have membership 0, so this equals weighing all K rules. The one output path of every step
+    and loop."""
     K = ss.rep.shape[0]
     w = delaunay.basic_weights(ss, lp, I)
     g = G[jnp.minimum(lp.basis, K - 1)]  # (n+1, m+r, n+1); virtual vertices carry w = 0
     O = vecmat(w, g[..., 0] + matvec(g[..., 1:], I))
     return O[: spec.n_outputs], O[spec.n_outputs:]
+
+
+def step(spec: ControllerSpec, ctrl: Controller, ss: delaunay.SiteSet, state: InferenceState, x: jax.Array):
+    """One inference step: returns (y (m,), new state with h' (r,)), paper eqs. 2-5.
+
+    The same computation as one step of :func:`closed_loop` (a Python loop of ``step``, with
+    :func:`refresh` every ``spec.refactor_every`` steps, gives its outputs).
+    """
+    I = normalize_inputs(spec, x, state.h)
+    # The basis search is discrete: gradients flow through the weights alone (see delaunay.weights).
+    lp = delaunay.solve_dual(ss, state.lp, jax.lax.stop_gradient(I))
+    y, h_next = _outputs(spec, delaunay.grouped(ss, ctrl.coeffs), ss, lp, I)
+    return y, InferenceState(h=h_next, lp=lp)
+
+
+def refresh(spec: ControllerSpec, ss: delaunay.SiteSet, state: InferenceState, x: jax.Array) -> InferenceState:
+    """Rebuilds the warm-start basis from scratch (call every few dozen steps in long loops)."""
+    I = normalize_inputs(spec, x, state.h)
+    return state._replace(lp=delaunay.refactor(ss, state.lp.basis, I))
 
 
 def population_closed_loop(spec: ControllerSpec, pop: Controller, observe, advance, env0, T: int,
@@ -209,14 +208,14 @@ def population_closed_loop(spec: ControllerSpec, pop: Controller, observe, advan
         I = norm(obs(env), state.h)
         # The basis search is discrete: gradients flow through the weights alone.
         lp = solve(ss, state.lp, jax.lax.stop_gradient(I))
-        y, h = jax.vmap(lambda g, s, l, i: _basic_outputs(spec, g, s, l, i))(G, ss, lp, I)
+        y, h = jax.vmap(lambda g, s, l, i: _outputs(spec, g, s, l, i))(G, ss, lp, I)
         env, rec = jax.vmap(advance)(env, y)
         return (env, InferenceState(h, lp)), (rec, h, lp.converged)
 
     def block(carry, length):
         env, state = carry
         x = obs(env)
-        state = jax.vmap(lambda s, st, xx: refresh(s, st, spec, xx))(ss, state, x)
+        state = jax.vmap(lambda s, st, xx: refresh(spec, s, st, xx))(ss, state, x)
         return jax.lax.scan(one, (env, state), None, length=length)
 
     R = max(1, min(spec.refactor_every, T))

@@ -133,3 +133,38 @@ def test_static_controller_without_internal_units():
     assert hs.shape == (3, 0) and bool(conv.all())
     # mu at 0.25: half on site 0 (1.0), half on site 2 (0.5 + 0 * x) -> 0.75
     np.testing.assert_allclose(np.asarray(ys[:, 0]), [1.0, 0.75, 2.0], atol=1e-6)
+
+
+_step = jax.jit(lambda ctrl, ss, state, x: C.step(SPEC, ctrl, ss, state, x))
+_refresh = jax.jit(lambda ss, state, x: C.refresh(SPEC, ss, state, x))
+
+
+def test_step_loop_equals_rollout_and_closed_loop():
+    # One output path: a Python loop of `step` (refreshing the basis at the loops' cadence) gives
+    # what `rollout` and `closed_loop` give, with a duplicated site whose weight is shared.
+    rng = np.random.default_rng(3)
+    ctrl = _random_controller(rng, jitter=0.08)
+    ctrl = ctrl._replace(sites=ctrl.sites.at[10].set(ctrl.sites[9]))  # a duplicate pair
+    T = 150  # > SPEC.refactor_every: the refresh cadence matters
+    xs = jnp.asarray(np.c_[1.4 * np.sin(np.arange(T) / 5.0), 0.5 + 0.4 * np.cos(np.arange(T) / 9.0)], jnp.float32)
+    h0 = jnp.array([0.3])
+    ss = C.prepare(SPEC, ctrl)
+    state = C.init_state(SPEC, ctrl, ss, xs[0], h0)
+    ys, hs = [], []
+    for t in range(T):
+        if t % SPEC.refactor_every == 0:
+            state = _refresh(ss, state, xs[t])
+        y, state = _step(ctrl, ss, state, xs[t])
+        ys.append(y)
+        hs.append(state.h)
+    ys, hs = np.array(ys), np.array(hs)
+    assert np.ptp(hs) > 0.1  # the internal unit really moves
+    ys_r, hs_r, conv = _rollout(ctrl, xs, h0)
+    assert bool(np.all(conv))
+    np.testing.assert_allclose(np.asarray(ys_r), ys, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(hs_r), hs, rtol=0, atol=1e-6)
+    # closed_loop with the inputs as its environment: the same outputs again.
+    _, ys_c, hs_c, _ = jax.jit(lambda c: C.closed_loop(SPEC, c, lambda t: xs[t], lambda t, y: (t + 1, y),
+                                                       jnp.zeros((), jnp.int32), T, h0))(ctrl)
+    np.testing.assert_array_equal(np.asarray(ys_c).reshape(T, 1), np.asarray(ys_r))
+    np.testing.assert_array_equal(np.asarray(hs_c), np.asarray(hs_r))
