@@ -44,7 +44,7 @@ def _env(**extra) -> dict:
 
 def _run(cmd, cwd, timeout, **env) -> subprocess.CompletedProcess:
     r = subprocess.run([str(c) for c in cmd], cwd=cwd, env=_env(**env), capture_output=True, text=True,
-                       timeout=timeout)
+                       timeout=timeout, check=False)
     assert r.returncode == 0, f"{' '.join(map(str, cmd))} exited {r.returncode}\n{r.stdout[-4000:]}\n{r.stderr[-4000:]}"
     return r
 
@@ -100,11 +100,10 @@ def test_wheel_in_a_fresh_venv_runs_khepera_and_finds_its_package_data(tmp_path)
     assert DATA in zipfile.ZipFile(wheel).namelist(), f"{wheel.name} lacks {DATA}: is it in package-data?"
 
     bin_ = fresh_venv(tmp_path / "venv", wheel)
-    where = json.loads(_run([bin_ / "python", "-c",
-                             "import json, sys, sysconfig, rfvjax, rfvjax.tasks.khepera as k; print(json.dumps("
-                             "[sysconfig.get_paths()['purelib'], rfvjax.__file__, str(k.apriori_path()), "
-                             "[m for m in sys.modules if m.startswith('__editable__')]]))"],
-                            tmp_path, 300).stdout)
+    probe = ("import json, sys, sysconfig, rfvjax, rfvjax.tasks.khepera as k; print(json.dumps("
+             "[sysconfig.get_paths()['purelib'], rfvjax.__file__, str(k.apriori_path()), "
+             "[m for m in sys.modules if m.startswith('__editable__')]]))")
+    where = json.loads(_run([bin_ / "python", "-c", probe], tmp_path, 300).stdout)
     site = Path(where[0]).resolve()
     assert Path(where[1]).resolve().is_relative_to(site), f"rfvjax imported from {where[1]}, not from {site}"
     assert Path(where[2]).resolve().is_relative_to(site) and Path(where[2]).is_file(), where[2]
