@@ -3,10 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import os
+import contextlib
+import importlib
+import inspect
+import io
+import re
 import sys
 import time
 from pathlib import Path
+
+# What a command reports in one line (``rfvjax <command>: <message>``, exit status 1) instead of
+# a traceback: a bad input file (rule file, scenario, checkpoint: their errors are ValueErrors
+# that name the file) or one that cannot be read or written.
+BAD_FILE_ERRORS = (ValueError, OSError)
 
 
 def _demo(args) -> int:
@@ -85,9 +94,8 @@ def _scenarios(args) -> int:
     try:
         scs = [scenario.load(f) for f in args.files] if args.files else scenario.family()
         world = sim.make_world(scs)
-    except (scenario.ScenarioError, ValueError, OSError) as e:
-        print(f"rfvjax scenarios: {e}", file=sys.stderr)
-        return 1
+    except BAD_FILE_ERRORS as e:
+        return _fail("scenarios", e)
     print(f"{len(scs)} scenario(s); running the hand-written '{args.policy}' controller for {args.steps} steps; "
           f"results go to {out.resolve()}")
     config = sim.TaskConfig(steps=args.steps)
@@ -110,26 +118,15 @@ def _scenarios(args) -> int:
 def _khepera(args) -> int:
     from rfvjax.experiments import khepera
 
-    runs = args.runs or (khepera.FULL if args.full else khepera.REDUCED)["runs"]
-    generations = args.generations or (khepera.FULL if args.full else khepera.REDUCED)["generations"]
+    protocol = khepera.FULL if args.full else khepera.REDUCED
     try:
-        khepera.run(args.out, runs=runs, generations=generations, seed=args.seed, pop_size=args.pop_size,
+        khepera.run(args.out, runs=args.runs or protocol["runs"],
+                    generations=args.generations or protocol["generations"], seed=args.seed, pop_size=args.pop_size,
                     chunk=args.chunk, apriori=args.apriori, conditions=args.conditions, steps=args.steps,
                     eval_steps=args.eval_steps, resume=args.resume, progress=not args.no_progress)
-    except (ValueError, OSError) as e:  # a bad rule file or checkpoint: say so, no traceback
-        print(f"rfvjax khepera: {e}", file=sys.stderr)
-        return 1
+    except BAD_FILE_ERRORS as e:
+        return _fail("khepera", e)
     return 0
-
-
-def _use_all_cores() -> None:
-    """One XLA host device per core, so batched runs are sharded over the cores (XLA:CPU runs
-    one program mostly on one core), and the settings that make MJX batch-invariant
-    (:mod:`rfvjax.xla`). XLA reads them when jax first creates its backend, so this must run
-    before any device is touched; a user's own XLA_FLAGS settings win."""
-    from rfvjax import xla
-
-    xla.configure(devices=os.cpu_count() or 1)
 
 
 def _plant(args) -> int:
@@ -139,9 +136,51 @@ def _plant(args) -> int:
     ft = None
     if args.finetune:
         ft = FinetuneConfig(steps=args.ft_steps, learning_rate=args.ft_lr, top=args.ft_top, every=args.ft_every)
-    plant.run(args.out, runs=args.runs, generations=args.generations, seed=args.seed, pop_size=args.pop_size,
-              chunk=args.chunk, finetune=ft, resume=args.resume, progress=not args.no_progress)
+    try:
+        plant.run(args.out, runs=args.runs, generations=args.generations, seed=args.seed, pop_size=args.pop_size,
+                  chunk=args.chunk, finetune=ft, resume=args.resume, progress=not args.no_progress)
+    except BAD_FILE_ERRORS as e:
+        return _fail("plant", e)
     return 0
+
+
+def _fail(command: str, error: Exception) -> int:
+    """One line on stderr for a bad input file (no traceback); the exit status of every such error."""
+    print(f"rfvjax {command}: {error}", file=sys.stderr)
+    return 1
+
+
+def _use_all_cores() -> None:
+    """One XLA host device per core and the settings that make MJX batch-invariant
+    (:func:`rfvjax.xla.configure`); before any device is touched. A user's own XLA_FLAGS win."""
+    from rfvjax import xla
+
+    xla.configure(devices="cores")
+
+
+# mujoco.mjx imports its optional Warp (GPU) backend and prints these when Warp is not
+# installed; rfvjax never uses Warp, so its commands leave them out.
+_WARP_NOTICE = re.compile(r"Failed to import (warp|mujoco_warp): No module named '[\w.]+'\n?")
+
+
+def _import_mjx_quietly() -> None:
+    """Imports ``mujoco.mjx`` with the Warp notices above filtered out of what it prints;
+    anything else it prints, and any error, comes through."""
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(buf):
+            importlib.import_module("mujoco.mjx")
+    finally:
+        sys.stdout.write(_without_warp_notices(buf.getvalue()))
+
+
+def _without_warp_notices(text: str) -> str:
+    return "".join(line for line in text.splitlines(keepends=True) if not _WARP_NOTICE.fullmatch(line))
+
+
+def _defaults(fn) -> dict:
+    """The keyword defaults of ``fn``: the commands take theirs from the experiments' ``run``."""
+    return {k: p.default for k, p in inspect.signature(fn).parameters.items() if p.default is not p.empty}
 
 
 def _positive(name, cast=int):
@@ -160,30 +199,47 @@ def _positive(name, cast=int):
     return parse
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The ``rfvjax`` argument parser; the experiments' defaults come from their ``run``."""
+    import dataclasses
+
+    from rfvjax.evolution.finetune import FinetuneConfig
+    from rfvjax.experiments import khepera, plant
+
     ap = argparse.ArgumentParser(prog="rfvjax", description="Recurrent Fuzzy Voronoi controllers in JAX")
     sub = ap.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="a short tour: memberships, a recurrent rollout, batched warm starts")
     demo.add_argument("--out", default="results/demo", help="output folder (default: results/demo)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--rules", type=int, default=6, help="random rules besides the 4 corners (0..12)")
+    pl_run = _defaults(plant.run)
     pl = sub.add_parser("plant", help="the paper's plant-control experiment (Table 1)",
                         description="Evolves RFV controllers for the recurrent plant of the paper's section 5.1 "
-                                    "(defaults: the paper's protocol, 50 runs x 1200 generations).")
-    pl.add_argument("--runs", type=_positive("--runs"), default=50, help="independent runs (default 50)")
-    pl.add_argument("--generations", type=_positive("--generations"), default=1200, help="default 1200")
-    pl.add_argument("--pop-size", type=_positive("--pop-size"), default=50, help="default 50")
-    pl.add_argument("--seed", type=int, default=0)
-    pl.add_argument("--out", default="results/plant", help="output folder (default: results/plant)")
-    pl.add_argument("--chunk", type=_positive("--chunk"), default=20, help="generations per compiled call")
+                                    f"(defaults: the paper's protocol, {pl_run['runs']} runs x "
+                                    f"{pl_run['generations']} generations).")
+    pl.add_argument("--runs", type=_positive("--runs"), default=pl_run["runs"],
+                    help=f"independent runs (default {pl_run['runs']})")
+    pl.add_argument("--generations", type=_positive("--generations"), default=pl_run["generations"],
+                    help=f"default {pl_run['generations']}")
+    pl.add_argument("--pop-size", type=_positive("--pop-size"), default=pl_run["pop_size"],
+                    help=f"default {pl_run['pop_size']}")
+    pl.add_argument("--seed", type=int, default=pl_run["seed"])
+    pl.add_argument("--out", default=pl_run["out"], help=f"output folder (default: {pl_run['out']})")
+    pl.add_argument("--chunk", type=_positive("--chunk"), default=pl_run["chunk"],
+                    help=f"generations per compiled call (default {pl_run['chunk']})")
     pl.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
     pl.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ftd = {f.name: f.default for f in dataclasses.fields(FinetuneConfig)}
     ft = pl.add_argument_group("hybrid: Lamarckian fine-tuning of the consequents with Adam (beyond the paper)")
     ft.add_argument("--finetune", action="store_true", help="enable fine-tuning")
-    ft.add_argument("--ft-every", type=_positive("--ft-every"), default=100, help="generations between (default 100)")
-    ft.add_argument("--ft-steps", type=_positive("--ft-steps"), default=20, help="Adam steps (default 20)")
-    ft.add_argument("--ft-top", type=_positive("--ft-top"), default=5, help="individuals per run (default 5)")
-    ft.add_argument("--ft-lr", type=_positive("--ft-lr", float), default=0.01, help="learning rate (default 0.01)")
+    ft.add_argument("--ft-every", type=_positive("--ft-every"), default=ftd["every"],
+                    help=f"generations between (default {ftd['every']})")
+    ft.add_argument("--ft-steps", type=_positive("--ft-steps"), default=ftd["steps"],
+                    help=f"Adam steps (default {ftd['steps']})")
+    ft.add_argument("--ft-top", type=_positive("--ft-top"), default=ftd["top"],
+                    help=f"individuals per run (default {ftd['top']})")
+    ft.add_argument("--ft-lr", type=_positive("--ft-lr", float), default=ftd["learning_rate"],
+                    help=f"learning rate (default {ftd['learning_rate']})")
     sc = sub.add_parser("scenarios", help="write the Khepera scenario family and plot a hand-written controller in it",
                         description="Writes the eight Khepera scenarios as JSON files (or loads yours) and a "
                                     "top-down PNG of each, with the trajectory of a hand-written controller.")
@@ -191,26 +247,39 @@ def main(argv=None) -> int:
     sc.add_argument("--out", default="results/scenarios", help="output folder (default: results/scenarios)")
     sc.add_argument("--policy", default="light_memory", choices=["light_memory", "memoryless", "braitenberg"])
     sc.add_argument("--steps", type=_positive("--steps"), default=500, help="control steps (default 500)")
+    kh_run, red, full = _defaults(khepera.run), khepera.REDUCED, khepera.FULL
     kh = sub.add_parser("khepera", help="the paper's evolutionary-robotics experiment (Table 2)",
                         description="Evolves RFV controllers for the Khepera light-signal task of the paper's "
                                     "section 5.2, without and with the a-priori rules of its Table 3. By default a "
-                                    "reduced protocol (2 runs x 25 generations, a few minutes); --full runs the "
-                                    "paper's 10 runs x 200 generations.")
-    kh.add_argument("--full", action="store_true", help="the paper's protocol: 10 runs x 200 generations")
-    kh.add_argument("--runs", type=_positive("--runs"), help="independent runs per condition (default 2; 10 with --full)")
-    kh.add_argument("--generations", type=_positive("--generations"), help="default 25; 200 with --full")
-    kh.add_argument("--pop-size", type=_positive("--pop-size"), default=50, help="default 50")
-    kh.add_argument("--seed", type=int, default=0)
-    kh.add_argument("--out", default="results/khepera", help="output folder (default: results/khepera)")
+                                    f"reduced protocol ({red['runs']} runs x {red['generations']} generations, a few "
+                                    f"minutes); --full runs the paper's {full['runs']} runs x {full['generations']} "
+                                    "generations.")
+    kh.add_argument("--full", action="store_true",
+                    help=f"the paper's protocol: {full['runs']} runs x {full['generations']} generations")
+    kh.add_argument("--runs", type=_positive("--runs"),
+                    help=f"independent runs per condition (default {red['runs']}; {full['runs']} with --full)")
+    kh.add_argument("--generations", type=_positive("--generations"),
+                    help=f"default {red['generations']}; {full['generations']} with --full")
+    kh.add_argument("--pop-size", type=_positive("--pop-size"), default=kh_run["pop_size"],
+                    help=f"default {kh_run['pop_size']}")
+    kh.add_argument("--seed", type=int, default=kh_run["seed"])
+    kh.add_argument("--out", default=kh_run["out"], help=f"output folder (default: {kh_run['out']})")
     kh.add_argument("--apriori", metavar="RULEFILE", help="a-priori rules (default: the paper's Table 3, shipped)")
-    kh.add_argument("--conditions", nargs="+", choices=["plain", "apriori"], default=["plain", "apriori"],
-                    help="which conditions to run (default both)")
-    kh.add_argument("--steps", type=_positive("--steps"), default=500, help="control steps per scenario (default 500)")
-    kh.add_argument("--eval-steps", type=_positive("--eval-steps"), default=800,
-                    help="steps of the final evaluation on all eight scenarios (default 800)")
-    kh.add_argument("--chunk", type=_positive("--chunk"), default=5, help="generations per compiled call")
+    kh.add_argument("--conditions", nargs="+", choices=list(khepera.CONDITIONS), default=list(kh_run["conditions"]),
+                    help="which conditions to run (default: " + " ".join(kh_run["conditions"]) + ")")
+    kh.add_argument("--steps", type=_positive("--steps"), default=kh_run["steps"],
+                    help=f"control steps per scenario (default {kh_run['steps']})")
+    kh.add_argument("--eval-steps", type=_positive("--eval-steps"), default=kh_run["eval_steps"],
+                    help=f"steps of the final evaluation on all eight scenarios (default {kh_run['eval_steps']})")
+    kh.add_argument("--chunk", type=_positive("--chunk"), default=kh_run["chunk"],
+                    help=f"generations per compiled call (default {kh_run['chunk']})")
     kh.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_*.npz")
     kh.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
     if args.command == "khepera":
         if args.pop_size < 2:
@@ -218,8 +287,10 @@ def main(argv=None) -> int:
         if len(set(args.conditions)) != len(args.conditions):
             ap.error("--conditions must not repeat a condition")
         _use_all_cores()
+        _import_mjx_quietly()
         return _khepera(args)
     if args.command == "scenarios":
+        _import_mjx_quietly()
         return _scenarios(args)
     if args.command == "plant":
         if args.pop_size < 2:

@@ -1,0 +1,122 @@
+"""The command line: defaults taken from the experiments, bad files reported in one line with
+exit status 1 (nothing overwritten), no Warp notices from mujoco.mjx."""
+
+import inspect
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rfvjax import cli
+from rfvjax.evolution import FinetuneConfig
+from rfvjax.experiments import khepera, plant
+
+# Population 5: --ft-top (default 5) may not exceed it, even without --finetune.
+TINY = ["--runs", "1", "--generations", "2", "--pop-size", "5", "--chunk", "1", "--no-progress"]
+
+
+def _defaults(fn):
+    return {k: p.default for k, p in inspect.signature(fn).parameters.items() if p.default is not p.empty}
+
+
+def test_defaults_come_from_the_experiments():
+    ap = cli.build_parser()
+    pl, want = ap.parse_args(["plant"]), _defaults(plant.run)
+    for k in ("runs", "generations", "pop_size", "seed", "chunk", "out"):
+        assert getattr(pl, k) == want[k], k
+    ft = FinetuneConfig()
+    assert (pl.ft_every, pl.ft_steps, pl.ft_top, pl.ft_lr) == (ft.every, ft.steps, ft.top, ft.learning_rate)
+    kh, want = ap.parse_args(["khepera"]), _defaults(khepera.run)
+    for k in ("pop_size", "seed", "chunk", "steps", "eval_steps", "out"):
+        assert getattr(kh, k) == want[k], k
+    assert kh.conditions == list(want["conditions"])
+    assert want["runs"] == khepera.REDUCED["runs"] and want["generations"] == khepera.REDUCED["generations"]
+
+
+def _one_line_error(capsys, command):
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"rfvjax {command}: ") and "Traceback" not in err, err
+    return err
+
+
+@pytest.fixture(scope="module")
+def plant_checkpoint(tmp_path_factory):
+    """A tiny finished plant run (1 run x 2 generations, population 5, chunk 1)."""
+    out = tmp_path_factory.mktemp("plant")
+    assert cli.main(["plant", *TINY, "--out", str(out)]) == 0
+    return out / "checkpoint.npz"
+
+
+def _resume_fails(tmp_path, checkpoint_bytes, capsys, *extra):
+    out = tmp_path / "o"
+    out.mkdir()
+    ckpt = out / "checkpoint.npz"
+    ckpt.write_bytes(checkpoint_bytes)
+    argv = ["plant", *TINY, "--out", str(out), "--resume", *extra]
+    assert cli.main(argv) == 1
+    assert ckpt.read_bytes() == checkpoint_bytes  # nothing overwritten...
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.npz"]  # ...nor written
+    return _one_line_error(capsys, "plant")
+
+
+def test_plant_resume_reports_a_truncated_checkpoint_in_one_line(plant_checkpoint, tmp_path, capsys):
+    data = plant_checkpoint.read_bytes()
+    err = _resume_fails(tmp_path, data[:len(data) // 2], capsys)
+    assert "checkpoint.npz: not a readable checkpoint: truncated, or not an .npz file" in err
+
+
+@pytest.mark.parametrize("extra, what", [(["--chunk", "2"], "chunk=1"), (["--pop-size", "6"], "pop_size=5"),
+                                         (["--finetune", "--ft-top", "1"], "finetune=None")])
+def test_plant_resume_reports_a_checkpoint_of_another_configuration_in_one_line(plant_checkpoint, tmp_path, capsys,
+                                                                               extra, what):
+    err = _resume_fails(tmp_path, plant_checkpoint.read_bytes(), capsys, *extra)
+    assert "checkpoint.npz: written with a different configuration" in err and what in err
+
+
+def test_plant_resume_reports_a_checkpoint_of_another_version_in_one_line(plant_checkpoint, tmp_path, capsys):
+    with np.load(plant_checkpoint) as z:
+        arrays = {k: z[k] for k in z.files}
+    header = json.loads(arrays["header"].tobytes())
+    arrays["header"] = np.frombuffer(json.dumps({**header, "version": 99}).encode(), np.uint8)
+    other = tmp_path / "v99.npz"
+    np.savez(other, **arrays)
+    err = _resume_fails(tmp_path, other.read_bytes(), capsys)
+    assert "checkpoint version 99" in err
+
+
+def test_a_finished_checkpoint_resumes_to_the_same_numbers(plant_checkpoint, tmp_path, capsys):
+    out = tmp_path / "again"
+    out.mkdir()
+    (out / "checkpoint.npz").write_bytes(plant_checkpoint.read_bytes())
+    assert cli.main(["plant", *TINY, "--out", str(out), "--resume"]) == 0
+    a, b = (json.loads((d / "summary.json").read_text()) for d in (plant_checkpoint.parent, out))
+    assert a["rms_per_run"] == b["rms_per_run"] and a["best_rms_held_out"] == b["best_rms_held_out"]
+
+
+@pytest.mark.parametrize("command", ["khepera", "scenarios"])
+def test_bad_files_give_the_same_exit_status_everywhere(command, tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    argv = (["khepera", "--apriori", str(bad), "--out", str(tmp_path / "o"), "--no-progress"] if command == "khepera"
+            else ["scenarios", str(bad), "--out", str(tmp_path / "o")])
+    assert cli.main(argv) == 1
+    assert str(bad) in _one_line_error(capsys, command)
+
+
+def test_warp_notices_are_filtered_and_nothing_else():
+    text = ("Failed to import warp: No module named 'warp'\nkept\n"
+            "Failed to import mujoco_warp: No module named 'warp'\nFailed to import warp: CUDA driver too old\n")
+    assert cli._without_warp_notices(text) == "kept\nFailed to import warp: CUDA driver too old\n"
+
+
+def test_commands_print_no_warp_notice(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).parents[1]))
+    r = subprocess.run([sys.executable, "-m", "rfvjax.cli", "scenarios", "--steps", "5", "--out", str(tmp_path)],
+                       capture_output=True, text=True, env=env, timeout=900)
+    assert r.returncode == 0, r.stderr
+    assert "| scenario | fitness |" in r.stdout
+    assert "Failed to import" not in r.stdout + r.stderr
