@@ -12,10 +12,13 @@ import sys
 import time
 from pathlib import Path
 
+from rfvjax.jsonio import DataFileError
+
 # What a command reports in one line (``rfvjax <command>: <message>``, exit status 1) instead of
-# a traceback: a bad input file (rule file, scenario, checkpoint: their errors are ValueErrors
-# that name the file) or one that cannot be read or written.
-BAD_FILE_ERRORS = (ValueError, OSError)
+# a traceback: a bad input file (rule file, scenario, checkpoint: each error is a DataFileError
+# naming the file) or one that cannot be read or written. Anything else is a bug and keeps its
+# traceback.
+BAD_FILE_ERRORS = (DataFileError, OSError)
 
 
 def _demo(args) -> int:
@@ -94,7 +97,7 @@ def _scenarios(args) -> int:
     try:
         scs = [scenario.load(f) for f in args.files] if args.files else scenario.family()
         world = sim.make_world(scs)
-    except BAD_FILE_ERRORS as e:
+    except (*BAD_FILE_ERRORS, ValueError) as e:  # ValueError: make_world refuses files that cannot share a world
         return _fail("scenarios", e)
     print(f"{len(scs)} scenario(s); running the hand-written '{args.policy}' controller for {args.steps} steps; "
           f"results go to {out.resolve()}")

@@ -63,8 +63,8 @@ from typing import Any, Iterator
 import jax.numpy as jnp
 import numpy as np
 
-from rfvjax._jsonio import DataFileError, atomic_write, read_json
-from rfvjax._jsonio import array as _array, int_ as _int, kind as _kind, number as _number, object_ as _object
+from rfvjax.jsonio import DataFileError, atomic_write, read_json
+from rfvjax.jsonio import array as _array, int_ as _int, kind as _kind, number as _number, object_ as _object
 from rfvjax.controller import Controller, ControllerSpec
 
 __all__ = ["FORMAT", "VERSION", "RuleFileError", "to_dict", "from_dict", "save", "load", "apriori_khepera_path"]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 
-from rfvjax import _jsonio, rules
+from rfvjax import jsonio, rules
 from rfvjax.controller import Controller, ControllerSpec, empty
 from rfvjax.rules import RuleFileError
 from rfvjax.tasks.khepera import apriori_path
@@ -256,7 +256,7 @@ def _fail_midway(monkeypatch, where):
     if where == "serialise":
         monkeypatch.setattr(rules, "_iter_json", broken)
     else:
-        monkeypatch.setattr(_jsonio.os, "replace", lambda *a: (_ for _ in ()).throw(RuntimeError("disk on fire")))
+        monkeypatch.setattr(jsonio.os, "replace", lambda *a: (_ for _ in ()).throw(RuntimeError("disk on fire")))
 
 
 @pytest.mark.parametrize("where", ["serialise", "rename"])

@@ -18,13 +18,15 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from rfvjax.jsonio import DataFileError
+
 __all__ = ["CheckpointError", "save", "load"]
 
 FORMAT = "rfvjax-ga-checkpoint"
 VERSION = 1
 
 
-class CheckpointError(ValueError):
+class CheckpointError(DataFileError):
     """A checkpoint file cannot be continued; the message starts with the file's path."""
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rfvjax._jsonio import atomic_write  # temporary file, fsync, rename
+from rfvjax.jsonio import atomic_write  # temporary file, fsync, rename
 from rfvjax.xla import compile_clock
 
 __all__ = ["atomic_write", "compile_clock", "ga_settings", "machine", "markdown_table", "savefig", "stats",

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from rfvjax._jsonio import DataFileError, array, atomic_write, number, object_, read_json
+from rfvjax.jsonio import DataFileError, array, atomic_write, number, object_, read_json
 from rfvjax.tasks.khepera.geometry import RASTER, geodesic, geodesic_field, segment_distance
 
 # Names defined beside this module, still served from here (see the module docstring). They are
