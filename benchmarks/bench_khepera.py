@@ -83,7 +83,8 @@ def native_loop(scenarios, pop, steps, nthread, with_controller=True):
 
     P, E = pop.sites.shape[0], len(scenarios)
     env = NativeRobots([sc for _ in range(P) for sc in scenarios], nthread=nthread)
-    ctrls = [ScipyRFV(pop.sites[p], pop.coeffs[p], np.asarray(pop.active[p])) for p in range(P)] if with_controller else []
+    ctrls = ([ScipyRFV(pop.sites[p], pop.coeffs[p], np.asarray(pop.active[p])) for p in range(P)]
+             if with_controller else [])
     x = env.reset()
     h = np.zeros((P * E, 1))
     motors = np.full((P * E, 2), 0.5)

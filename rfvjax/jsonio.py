@@ -13,7 +13,8 @@ import math
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
+from collections.abc import Iterable
 
 __all__ = ["DataFileError", "read_json", "atomic_write", "object_", "array", "number", "int_", "kind"]
 

@@ -18,7 +18,7 @@ evolution: the learned traits are inherited).
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

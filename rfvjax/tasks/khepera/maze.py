@@ -85,7 +85,7 @@ def _walls_from_cells(cells) -> list:
     return sorted(walls)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _family_dicts() -> dict:
     cells = _tree_cells()
     walls = [[v * CELL for v in w] for w in _walls_from_cells(cells)]

@@ -65,18 +65,21 @@ def xml(sc: Scenario, timestep: float = CONTROL_PERIOD, iterations: int = 3, ls_
         ang = math.degrees(math.atan2(y1 - y0, x1 - x0))
         walls.append(f'    <geom name="wall{i}" type="box" pos="{_f((x0 + x1) / 2)} {_f((y0 + y1) / 2)} {_f(z)}" '
                      f'size="{_f(L / 2)} {_f(sc.wall_thickness / 2)} {_f(z)}" euler="0 0 {_f(ang)}" material="wall"/>')
-    lamps = [f'    <site name="lamp{i}" pos="{_f(x)} {_f(y)} {_f(z)}" size="0.01" rgba="{"1 .9 0 1" if on else ".5 .5 .5 1"}"/>'
+    lamps = [f'    <site name="lamp{i}" pos="{_f(x)} {_f(y)} {_f(z)}" size="0.01" '
+             f'rgba="{"1 .9 0 1" if on else ".5 .5 .5 1"}"/>'
              for i, ((x, y), on) in enumerate(zip(sc.lamps, sc.lamp_on))]
     sensors, ranges = [], []
     for i, (x, y, a) in enumerate(robot.SENSORS):
         c, s = math.cos(math.radians(a)), math.sin(math.radians(a))
-        sensors.append(f'      <site name="S{i}" pos="{_f(x / 1000)} {_f(y / 1000)} 0" zaxis="{c:.9f} {s:.9f} 0" size="0.002"/>')
+        sensors.append(f'      <site name="S{i}" pos="{_f(x / 1000)} {_f(y / 1000)} 0" '
+                       f'zaxis="{c:.9f} {s:.9f} 0" size="0.002"/>')
         ranges.append(f'    <rangefinder name="S{i}" site="S{i}" cutoff="{_f(robot.IR_RANGE)}"/>')
     sensor = f"  <sensor>\n{chr(10).join(ranges)}\n  </sensor>" if rangefinders else ""
     half = robot.WHEEL_BASE / 2
     kv = MASS / (2 * timestep)  # deadbeat gains, see the module docstring
     inertia = 2 * kv * half * half * timestep
     lateral = MASS / timestep
+    no_slip = f"0 0 {_f(-lateral)}"  # the damper's bias parameters
     x, y, th = sc.start
     return f"""<mujoco model="khepera-{sc.name or 'scenario'}">
   <option timestep="{_f(timestep)}" gravity="0 0 0" integrator="Euler" iterations="{iterations}"
@@ -106,7 +109,7 @@ def xml(sc: Scenario, timestep: float = CONTROL_PERIOD, iterations: int = 3, ls_
   <actuator>
     <velocity name="left" site="wheel_left" kv="{_f(kv)}" gear="1 0 0 0 0 0"/>
     <velocity name="right" site="wheel_right" kv="{_f(kv)}" gear="1 0 0 0 0 0"/>
-    <general name="no_slip" site="centre" gear="0 1 0 0 0 0" gainprm="0" biastype="affine" biasprm="0 0 {_f(-lateral)}"/>
+    <general name="no_slip" site="centre" gear="0 1 0 0 0 0" gainprm="0" biastype="affine" biasprm="{no_slip}"/>
   </actuator>
 {sensor}
   <keyframe><key name="start" qpos="{_f(x)} {_f(y)} {_f(th)}"/></keyframe>

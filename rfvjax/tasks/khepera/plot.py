@@ -64,8 +64,8 @@ def plot_scenario(sc: Scenario, trajectories=(), labels=None, alive=None, ax=Non
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     turns = ", ".join(sc.turns)
-    ax.set_title(title if title is not None else f"scenario {sc.name}: lamps {''.join('1' if o else '0' for o in sc.lamp_on)}"
-                 f" -> {turns}", fontsize=10)
+    lamps = "".join("1" if o else "0" for o in sc.lamp_on)
+    ax.set_title(title if title is not None else f"scenario {sc.name}: lamps {lamps} -> {turns}", fontsize=10)
     if any(lbl for lbl in labels):
         ax.legend(loc="upper right", fontsize=8)
     return fig

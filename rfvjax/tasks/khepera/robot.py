@@ -38,8 +38,8 @@ import numpy as np
 
 from rfvjax.ordered import fmean, fsum
 
-__all__ = ["wall_boxes", "cast", "RADIUS", "WHEEL_BASE", "MAX_SPEED", "IR_RANGE", "LIGHT_RANGE", "LIGHT_HALF_ANGLE", "SENSORS",
-           "SENSOR_POS", "SENSOR_DIR", "proximity", "light", "inputs", "INPUT_NAMES"]
+__all__ = ["wall_boxes", "cast", "RADIUS", "WHEEL_BASE", "MAX_SPEED", "IR_RANGE", "LIGHT_RANGE", "LIGHT_HALF_ANGLE",
+           "SENSORS", "SENSOR_POS", "SENSOR_DIR", "proximity", "light", "inputs", "INPUT_NAMES"]
 
 RADIUS = 0.0275  # body radius, m
 WHEEL_BASE = 0.053  # distance between the wheels, m

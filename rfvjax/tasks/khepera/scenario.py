@@ -103,7 +103,7 @@ class Scenario:
         """Geodesic distance from the start to the target, metres."""
         return float(geodesic(self, self.start[None, :2])[0])
 
-    def same_walls(self, other: "Scenario") -> bool:
+    def same_walls(self, other: Scenario) -> bool:
         return (self.wall_thickness == other.wall_thickness and self.walls.shape == other.walls.shape
                 and bool(np.all(self.walls == other.walls)))
 
@@ -143,7 +143,8 @@ def _parse(d: Any) -> Scenario:
         lamps.append(_point(lamp["pos"], f"lamps[{i}].pos"))
         on.append(lamp["on"])
     object_(d["start"], "start", ("pos", "heading"))
-    start = np.append(_point(d["start"]["pos"], "start.pos"), math.radians(number(d["start"]["heading"], "start.heading")))
+    heading = math.radians(number(d["start"]["heading"], "start.heading"))
+    start = np.append(_point(d["start"]["pos"], "start.pos"), heading)
     target = _point(d["target"], "target")
     inter, turns = [], []
     for i, it in enumerate(array(d["intersections"], "intersections")):

@@ -107,7 +107,8 @@ class Evaluation(NamedTuple):
     trajectory: dict | None  # with record=True: arrays (P, E, T, ...), see :func:`evaluate`
 
 
-_PER_SCENARIO = ("start", "lamps", "lamp_on", "origin", "field", "max_distance", "inv_max_distance")  # World fields with an E axis
+# The World fields with an E (scenario) axis.
+_PER_SCENARIO = ("start", "lamps", "lamp_on", "origin", "field", "max_distance", "inv_max_distance")
 _ROBOT_BODY = 1  # the robot is the first body after the world (checked in make_world)
 
 
@@ -145,7 +146,8 @@ def make_world(scenarios, dtype=jnp.float32, **mjcf_kw) -> World:
     return World(mx=mx, start=f([sc.start for sc in scenarios]), lamps=f(lamps), lamp_on=jnp.asarray(on),
                  origin=f([o for o, _ in fields]), field=f([fl for _, fl in fields]),
                  max_distance=f([sc.max_distance for sc in scenarios]),
-                 inv_max_distance=f([1.0 / sc.max_distance for sc in scenarios]), site_ids=jnp.asarray(_site_ids(m), jnp.int32),
+                 inv_max_distance=f([1.0 / sc.max_distance for sc in scenarios]),
+                 site_ids=jnp.asarray(_site_ids(m), jnp.int32),
                  boxes=tuple(f(a) for a in robot.wall_boxes(first.walls, first.wall_thickness)))
 
 
