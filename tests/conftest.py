@@ -1,5 +1,7 @@
 """Shared fixtures. Compiled functions are module-level so every test reuses one compilation."""
 
+import functools
+
 from rfvjax import xla  # noqa: E402  (imports jax, but creates no backend yet)
 
 xla.configure(devices=2)  # two host devices for the sharding tests, MJX batch-invariant
@@ -36,3 +38,21 @@ def assert_batch_invariant(f, pop, sizes=(1, 3, 16)):
         got = np.concatenate([np.asarray(f(take(slice(i, i + b)))) for i in range(0, n - n % b, b)])
         np.testing.assert_array_equal(got, full[:len(got)], err_msg=f"sub-batches of {b}")
     return full
+
+
+@functools.cache
+def _khepera_family():
+    from rfvjax.tasks.khepera import scenario as S
+
+    return tuple(S.family())
+
+
+def khepera_family(names=None):
+    """The eight Khepera scenarios (or those named), built once per process: each build runs the
+    geodesic Dijkstra of every scenario, seconds that every test module would pay again at
+    collection."""
+    fam = _khepera_family()
+    if names is None:
+        return list(fam)
+    by_name = {sc.name: sc for sc in fam}
+    return [by_name[n] for n in names]

@@ -14,6 +14,7 @@ import pytest
 from rfvjax import cli
 from rfvjax.evolution import FinetuneConfig
 from rfvjax.experiments import khepera, plant
+from rfvjax.tasks.khepera import scenario as S
 
 # Population 5: --ft-top (default 5) may not exceed it, even without --finetune.
 TINY = ["--runs", "1", "--generations", "2", "--pop-size", "5", "--chunk", "1", "--no-progress"]
@@ -63,12 +64,14 @@ def _resume_fails(tmp_path, checkpoint_bytes, capsys, *extra):
     return _one_line_error(capsys, "plant")
 
 
+@pytest.mark.slow
 def test_plant_resume_reports_a_truncated_checkpoint_in_one_line(plant_checkpoint, tmp_path, capsys):
     data = plant_checkpoint.read_bytes()
     err = _resume_fails(tmp_path, data[:len(data) // 2], capsys)
     assert "checkpoint.npz: not a readable checkpoint: truncated, or not an .npz file" in err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("extra, what", [(["--chunk", "2"], "chunk=1"), (["--pop-size", "6"], "pop_size=5"),
                                          (["--finetune", "--ft-top", "1"], "finetune=None")])
 def test_plant_resume_reports_a_checkpoint_of_another_configuration_in_one_line(plant_checkpoint, tmp_path, capsys,
@@ -77,6 +80,7 @@ def test_plant_resume_reports_a_checkpoint_of_another_configuration_in_one_line(
     assert "checkpoint.npz: written with a different configuration" in err and what in err
 
 
+@pytest.mark.slow
 def test_plant_resume_reports_a_checkpoint_of_another_version_in_one_line(plant_checkpoint, tmp_path, capsys):
     with np.load(plant_checkpoint) as z:
         arrays = {k: z[k] for k in z.files}
@@ -88,6 +92,7 @@ def test_plant_resume_reports_a_checkpoint_of_another_version_in_one_line(plant_
     assert "checkpoint version 99" in err
 
 
+@pytest.mark.slow
 def test_a_finished_checkpoint_resumes_to_the_same_numbers(plant_checkpoint, tmp_path, capsys):
     out = tmp_path / "again"
     out.mkdir()
@@ -113,6 +118,7 @@ def test_warp_notices_are_filtered_and_nothing_else():
     assert cli._without_warp_notices(text) == "kept\nFailed to import warp: CUDA driver too old\n"
 
 
+@pytest.mark.slow
 def test_commands_print_no_warp_notice(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).parents[1]))
     r = subprocess.run([sys.executable, "-m", "rfvjax.cli", "scenarios", "--steps", "5", "--out", str(tmp_path)],
@@ -120,3 +126,49 @@ def test_commands_print_no_warp_notice(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "| scenario | fitness |" in r.stdout
     assert "Failed to import" not in r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["khepera", "--pop-size", "1"], "--pop-size must be >= 2"),
+    (["khepera", "--conditions", "plain", "plain"], "must not repeat"),
+    (["khepera", "--runs", "0"], "--runs must be >= 1"),
+    (["khepera", "--conditions", "other"], "invalid choice"),
+])
+def test_khepera_command_refuses_bad_arguments(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        cli.main(argv)
+    assert message in capsys.readouterr().err
+
+def test_khepera_command_reports_a_bad_rule_file(tmp_path, capsys):
+    bad = tmp_path / "rules.json"
+    bad.write_text(json.dumps({"format": "rfvjax-rules", "version": 1}))
+    assert cli.main(["khepera", "--apriori", str(bad), "--out", str(tmp_path / "o"), "--no-progress"]) == 1
+    assert "missing key 'spec'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="conditions must be distinct names"):
+        khepera.run(tmp_path / "o", conditions=("plain", "tuned"))
+
+@pytest.mark.slow
+def test_demo_writes_figures(tmp_path, capsys):
+    assert cli.main(["demo", "--out", str(tmp_path), "--rules", "3"]) == 0
+    assert (tmp_path / "membership.png").stat().st_size > 1000
+    assert (tmp_path / "rollout.png").stat().st_size > 1000
+    assert "done in" in capsys.readouterr().out
+
+def test_demo_rejects_bad_arguments():
+    with pytest.raises(SystemExit):
+        cli.main(["demo", "--rules", "99"])
+
+@pytest.mark.slow
+def test_scenarios_command_writes_files_and_refuses_bad_ones(tmp_path, capsys):
+    from rfvjax import cli
+
+    assert cli.main(["scenarios", "--out", str(tmp_path), "--policy", "light_memory"]) == 0
+    out = capsys.readouterr().out
+    assert "| LRL |" in out and "left, right, left | left, right, left |" in out
+    assert (tmp_path / "RRL.png").stat().st_size > 10_000
+    assert S.load(tmp_path / "RRL.json").turns == ("right", "right", "left")
+    bad = json.loads((tmp_path / "RRL.json").read_text())
+    bad["start"]["pos"] = [0.0, 0.06]
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    assert cli.main(["scenarios", str(tmp_path / "bad.json"), "--out", str(tmp_path / "b")]) == 1
+    assert "inside or against walls" in capsys.readouterr().err

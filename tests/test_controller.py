@@ -10,7 +10,8 @@ from rfvjax import controller as C
 from rfvjax import rules
 from rfvjax.tasks.khepera import apriori_path
 
-SPEC = C.ControllerSpec(n_inputs=2, n_outputs=1, n_internal=1, capacity=12, input_low=(-2.0, 0.0), input_high=(2.0, 1.0))
+SPEC = C.ControllerSpec(n_inputs=2, n_outputs=1, n_internal=1, capacity=12, input_low=(-2.0, 0.0),
+                        input_high=(2.0, 1.0))
 _rollout = jax.jit(lambda ctrl, xs, h0: C.rollout(SPEC, ctrl, xs, h0))
 
 
@@ -85,6 +86,7 @@ def test_single_linear_consequent_is_reproduced():
     np.testing.assert_allclose(np.asarray(ys)[:, 0], a[0] + I @ a[1:], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_population_vmap_and_gradient():
     rng = np.random.default_rng(2)
     pop = jax.tree.map(lambda *a: jnp.stack(a), *[_random_controller(rng) for _ in range(3)])
@@ -125,9 +127,11 @@ def test_spec_validation():
         C.ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=0)
 
 
+@pytest.mark.slow
 def test_static_controller_without_internal_units():
     spec = C.ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=4)
-    ctrl = C.Controller(jnp.array([[0.0], [1.0], [0.5], [0.0]]), jnp.array([[[1.0, 0]], [[0, 2]], [[0.5, 0]], [[0, 0]]]),
+    ctrl = C.Controller(jnp.array([[0.0], [1.0], [0.5], [0.0]]),
+                        jnp.array([[[1.0, 0]], [[0, 2]], [[0.5, 0]], [[0, 0]]]),
                         jnp.array([True, True, True, False]), jnp.zeros(4, bool))
     ys, hs, conv = C.rollout(spec, ctrl, jnp.array([[0.0], [0.25], [1.0]]))
     assert hs.shape == (3, 0) and bool(conv.all())

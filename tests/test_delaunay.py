@@ -33,8 +33,15 @@ def _padded(sites, cap=CAP):
     return s, a
 
 
-@pytest.mark.parametrize("x64", [True, False], ids=["float64", "float32"])
-@pytest.mark.parametrize("n", [2, 3, 4, 6])
+_SLOW = pytest.mark.slow
+
+
+# The fast tier keeps one case per dimension that matters (a compilation each): n = 2 in float64,
+# the plant's n = 3 and the Khepera's n = 6 in float32.
+@pytest.mark.parametrize("n, x64", [
+    (2, True), (3, False), (6, False), pytest.param(2, False, marks=_SLOW), pytest.param(3, True, marks=_SLOW),
+    pytest.param(4, True, marks=_SLOW), pytest.param(4, False, marks=_SLOW), pytest.param(6, True, marks=_SLOW)],
+    ids=lambda v: {True: "float64", False: "float32"}.get(v, str(v)))
 def test_matches_scipy_delaunay(n, x64):
     rng = np.random.default_rng(n)
     tol = 1e-9 if x64 else 1e-4
@@ -156,7 +163,11 @@ def _simplices_overlap(sites, mu):
     return bad
 
 
-@pytest.mark.parametrize("name,sites", list(_degenerate_families()), ids=lambda v: v if isinstance(v, str) else "")
+# The fast tier keeps the 2-D families (the a-priori flag's square is one); each further
+# dimension is a compilation of its own.
+@pytest.mark.parametrize("name,sites", [(name, s) if s.shape[1] == 2 else pytest.param(name, s, marks=_SLOW)
+                                        for name, s in _degenerate_families()],
+                         ids=lambda v: v if isinstance(v, str) else "")
 def test_degenerate_sets_are_consistent_and_continuous(name, sites):
     rng = np.random.default_rng(1)
     K, n = sites.shape
@@ -185,6 +196,7 @@ def test_degenerate_sets_are_consistent_and_continuous(name, sites):
         np.testing.assert_allclose(np.asarray(mu32)[:, :K], mu, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_duplicates_share_weight_equally():
     sites = np.array([[0, 0], [1, 0], [0, 1], [1, 0], [1, 1.0]])
     mu = np.asarray(membership(jnp.asarray(sites, jnp.float32), jnp.ones(5, bool), jnp.array([[0.9, 0.05]])))[0]
@@ -196,6 +208,7 @@ def test_duplicates_share_weight_equally():
 _traj = jax.jit(jax.vmap(membership_trajectory, in_axes=(0, 0, 0)))
 
 
+@pytest.mark.slow
 def test_warm_start_equals_cold_start():
     rng = np.random.default_rng(3)
     P, K, n, T = 3, 20, 4, 300
@@ -215,6 +228,7 @@ def test_warm_start_equals_cold_start():
     assert float(np.mean(info.pivots)) < 1.0  # the point of warm starts
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("jump", [0.05, 1.0], ids=["small-steps", "far-jumps"])
 def test_batched_compacted_solve_equals_per_lane_solve(jump):
     """solve_dual_batch (capped stages, gathered stragglers) == solve_dual lane by lane, for
@@ -240,6 +254,7 @@ def test_batched_compacted_solve_equals_per_lane_solve(jump):
 
 
 # ---------------------------------------------------------------- compilation and API
+@pytest.mark.slow
 def test_no_recompile_with_new_values(caplog):
     rng = np.random.default_rng(4)
     f = jax.jit(membership)
@@ -274,6 +289,7 @@ def test_bad_input_raises_clear_errors():
         membership(jnp.zeros(4), jnp.ones(4, bool), jnp.zeros(2))
 
 
+@pytest.mark.slow
 def test_outside_hull_is_continuous_partition():
     sites = jnp.array([[0.4, 0.4], [0.6, 0.4], [0.5, 0.6], [0.5, 0.45]])
     t = jnp.linspace(0, 1, 400)[:, None]
@@ -284,6 +300,7 @@ def test_outside_hull_is_continuous_partition():
     assert delaunay.Info._fields == ("converged", "pivots")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("x64", [True, False], ids=["float64", "float32"])
 def test_batched_queries_equal_queries_one_at_a_time_bit_for_bit(x64):
     """A query's memberships do not depend on the batch it is solved in: the same bits alone, in

@@ -129,6 +129,7 @@ def fitness1(pop):
     return jax.vmap(lambda ind: jnp.sqrt(ordered.fmean((_static_output(ind, XS1)[:, 0] - TARGET1) ** 2)))(pop)
 
 
+@pytest.mark.slow
 def test_ga_fits_piecewise_linear_function():
     state, hist = evolve(0, fitness1, CFG1, generations=60, chunk=20, progress=False)
     assert hist["best_ever"][0] > 0.1 and float(state.best_fitness) < 0.03
@@ -145,6 +146,7 @@ def fitness2(pop):
     return jax.vmap(lambda ind: jnp.sqrt(jnp.mean((_static_output(ind, XS2)[:, 0] - TARGET2) ** 2)))(pop)
 
 
+@pytest.mark.slow
 def test_ga_grows_rules_when_needed():
     state, hist = evolve(1, fitness2, CFG2, generations=60, chunk=30, progress=False)
     assert float(state.best_fitness) < 0.5 * float(hist["best_ever"][0])
@@ -152,6 +154,7 @@ def test_ga_grows_rules_when_needed():
 
 
 # ---------------------------------------------------------------- determinism, runs, checkpoints
+@pytest.mark.slow
 def test_determinism_and_no_recompile(caplog):
     a, ha = evolve(5, fitness1, CFG1, generations=6, chunk=3, progress=False)
     with jax.log_compiles(True), caplog.at_level(logging.DEBUG):
@@ -164,6 +167,7 @@ def test_determinism_and_no_recompile(caplog):
     assert not np.array_equal(np.asarray(a.population.sites), np.asarray(c.population.sites))
 
 
+@pytest.mark.slow
 def test_batched_runs_sharded_equal_unsharded():
     assert jax.device_count() == 2  # conftest forces two host devices
     s1, h1 = evolve(2, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False, shard=True)
@@ -176,6 +180,7 @@ def test_batched_runs_sharded_equal_unsharded():
     assert not np.array_equal(np.asarray(s1.population.sites[0]), np.asarray(s1.population.sites[1]))
 
 
+@pytest.mark.slow
 def test_checkpoint_resume_is_bit_identical(tmp_path):
     path = tmp_path / "ga.npz"
     full, hf = evolve(3, fitness1, CFG1, generations=8, chunk=2, runs=2, progress=False)
@@ -193,11 +198,13 @@ def test_checkpoint_resume_is_bit_identical(tmp_path):
         evolve(3, fitness1, CFG1, generations=8, chunk=2, progress=False, checkpoint=path, resume=True)
 
 
+@pytest.mark.slow
 def test_apriori_rules_survive_evolution():
     apriori = _individual(0, 0, 4)
     cfg = GAConfig(spec=SPEC, pop_size=8, init_rules=(3, 5))
     st0 = init(jax.random.key(0), cfg, PARAMS, apriori)
-    assert bool(jnp.all(st0.population.frozen[:, :4])) and bool(jnp.all(st0.population.sites[:, :4] == apriori.sites[:4]))
+    assert bool(jnp.all(st0.population.frozen[:, :4]))
+    assert bool(jnp.all(st0.population.sites[:, :4] == apriori.sites[:4]))
     with pytest.raises(ValueError, match="capacity"):
         init(jax.random.key(0), GAConfig(spec=SPEC, pop_size=8, init_rules=(7, 8)), PARAMS, apriori)
     # Through a whole evolution, every individual keeps the a-priori rules bit for bit.

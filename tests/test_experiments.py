@@ -1,6 +1,8 @@
 """What the experiments share (rfvjax.experiments.common), their tables, and evolve's word on
 the first chunk's compilation."""
 
+import json
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -73,6 +75,7 @@ def test_table2_experiment_layout():
 SPEC = ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("progress", [True, False])
 def test_evolve_says_when_the_first_chunk_compiles(progress, capsys):
     def fitness(pop):  # a new function each time: a chunk not compiled yet
@@ -86,3 +89,35 @@ def test_evolve_says_when_the_first_chunk_compiles(progress, capsys):
     assert out.count("compiling") <= 1
     evolve(1, fitness, config, generations=2, chunk=1, progress=progress)  # compiled already: no word
     assert "compiling" not in capsys.readouterr().out
+
+
+def test_lamp_flag_is_set_by_light_and_cleared_by_leaving_an_intersection():
+    light = np.zeros(30)
+    light[3:6] = 0.1  # a lamp before the first intersection
+    light[20:22] = 0.05  # and one before the third
+    flag = khepera.lamp_flag(light, leaves=[10, 15, 25])
+    want = np.zeros(30)
+    want[3:10] = 1  # remembered until the robot leaves intersection 1 at step 10
+    want[20:25] = 1
+    np.testing.assert_array_equal(flag, want)
+    assert khepera.semantics(flag * 0.8 + 0.1, flag) == pytest.approx(1.0)
+    assert khepera.semantics(-flag, flag) == pytest.approx(-1.0)
+    assert np.isnan(khepera.semantics(np.ones(30), flag))
+
+def test_protocol_table_puts_our_rows_next_to_the_papers(tmp_path):
+    from benchmarks import bench_khepera as bk
+
+    cond = {"fitness": {"mean": 0.25, "best": 0.3, "var": 0.001}, "wall_time_s": 120.0,
+            "held_out_turns_correct_mean": 0.5,
+            "best_controller": {"held_out_turns_correct": 2 / 3, "semantics": 0.42}}
+    summary = {"protocol": {"runs": 10, "generations": 200}, "fitness_bound": {"mean": 0.8296},
+               "conditions": {"plain": dict(cond, fitness_alone={"mean": 0.2, "best": 0.29, "var": 0.002}),
+                              "apriori": dict(cond, wall_time_s=60.0)}}
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    rows = bk.protocol_table([tmp_path]).splitlines()
+    assert rows[2].startswith("| RFV (paper) | 10 x 200 | 0.7728 | 0.8723 | 0.0686 |")
+    assert rows[4] == "| rfvjax RFV | 10 x 200 | 0.2500 | 0.3000 | 0.0010 | 67% | 50% | 0.42 | 2.0 |"
+    assert rows[5] == ("| rfvjax RFV, each run's best re-evaluated alone | 10 x 200 | 0.2000 | 0.2900 | 0.0020 "
+                       "|  |  |  |  |")
+    assert rows[6].startswith("| rfvjax RFV + a-priori |") and rows[6].endswith("| 1.0 |")
+    assert "| 0.8296 |" in rows[7]

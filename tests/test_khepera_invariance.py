@@ -10,13 +10,14 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
-from conftest import assert_batch_invariant, assert_same_bits
+from conftest import assert_batch_invariant, assert_same_bits, khepera_family
 from rfvjax import xla
 from rfvjax.evolution import GAConfig, evolve
-from rfvjax.tasks.khepera import scenario as S, sim
+from rfvjax.tasks.khepera import sim
 
-WORLD = sim.make_world(S.family(["LLR", "RRR"]))
+WORLD = sim.make_world(khepera_family(["LLR", "RRR"]))
 SPEC = sim.make_spec(capacity=16)
 TASK = sim.TaskConfig(steps=40)
 FITNESS = sim.fitness_fn(WORLD, SPEC, TASK)
@@ -33,12 +34,14 @@ def test_settings_are_in_force():
     assert xla.is_deterministic() and jax.device_count() == 2
 
 
+@pytest.mark.slow
 def test_evolve_sharded_equals_one_device_bit_for_bit():
     (s1, h1), (s2, h2) = _evolved()
     assert len(s1.population.sites.sharding.device_set) == 2
     assert_same_bits((s1, h1), (s2, h2))
 
 
+@pytest.mark.slow
 def test_fitness_is_the_same_alone_in_any_slot_and_any_batch():
     (state, _), _ = _evolved()
     flat = jax.tree.map(lambda a: jnp.asarray(a).reshape((-1,) + a.shape[2:]), state.population)  # 12 evolved
@@ -47,6 +50,7 @@ def test_fitness_is_the_same_alone_in_any_slot_and_any_batch():
     assert np.unique(full).size > 4
 
 
+@pytest.mark.slow
 def test_noise_follows_the_scenario_not_the_slot():
     (state, _), _ = _evolved()
     pop = jax.tree.map(lambda a: jnp.asarray(a).reshape((-1,) + a.shape[2:]), state.population)

@@ -83,6 +83,7 @@ def test_overflowing_loop_scores_worst():
     assert float(plant.rms(SPEC, c, plant.reference())) == np.inf
 
 
+@pytest.mark.slow
 def test_finetune_gradient_matches_finite_differences_and_never_worsens():
     rng = np.random.default_rng(2)
     with jax.enable_x64(True):
@@ -112,12 +113,14 @@ def test_finetune_gradient_matches_finite_differences_and_never_worsens():
             np.testing.assert_array_equal(new.coeffs[r, 1 - i], pops.coeffs[r, 1 - i])  # ...only it (top=1)
             np.testing.assert_array_equal(new.coeffs[r, i, :2], pops.coeffs[r, i, :2])  # frozen: bit-identical
             inactive = ~np.asarray(pops.active[r, i])
-            np.testing.assert_array_equal(np.asarray(new.coeffs[r, i])[inactive], np.asarray(pops.coeffs[r, i])[inactive])
+            np.testing.assert_array_equal(np.asarray(new.coeffs[r, i])[inactive],
+                                          np.asarray(pops.coeffs[r, i])[inactive])
         # The reported fitness is the fitness of the written-back coefficients.
         np.testing.assert_allclose(np.asarray(fit(jax.tree.map(lambda a: a.reshape((4,) + a.shape[2:]), new))),
                                    np.asarray(f1).reshape(-1), rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_cli_tiny_protocol_writes_every_file_and_improves(tmp_path, capsys):
     out = tmp_path / "plant"
     argv = ["plant", "--runs", "2", "--generations", "6", "--chunk", "3", "--pop-size", "8", "--out", str(out),
@@ -161,6 +164,7 @@ def _evolved():
     return fit, runs
 
 
+@pytest.mark.slow
 def test_evolve_sharded_over_two_devices_equals_one_device_bit_for_bit():
     assert jax.device_count() == 2  # conftest forces two host devices
     _, ((s1, h1), (s2, h2)) = _evolved()
@@ -169,6 +173,7 @@ def test_evolve_sharded_over_two_devices_equals_one_device_bit_for_bit():
     assert not np.array_equal(h1["best"][0], h1["best"][1])  # two different runs
 
 
+@pytest.mark.slow
 def test_fitness_of_evolved_controllers_does_not_depend_on_the_batch():
     fit, ((state, _), _) = _evolved()
     pop = jax.tree.map(lambda a: jnp.asarray(a).reshape((-1,) + a.shape[2:]), state.population)  # 32 individuals

@@ -1,12 +1,12 @@
-"""Smoke runs: the demo command writes its figures, the benchmark script produces its table."""
+"""The benchmark scripts: a smoke run of the membership benchmark and the RESULTS.md recorder."""
 
 import pytest
 
 from benchmarks import bench_membership
 from benchmarks._record import record, report, table
-from rfvjax import cli
 
 
+@pytest.mark.slow
 def test_benchmark_smoke(tmp_path):
     header, rows, meta = bench_membership.run(K=8, n=2, Q=300, P=2, T=64, repeats=1)
     assert len(rows) == 2 and all(len(r) == len(header) for r in rows)
@@ -23,15 +23,3 @@ def test_report_prints_and_records_only_when_asked(tmp_path, capsys):
     report("kept", "| b |", {"k": 1}, path=path)
     assert capsys.readouterr().out == "| b |\n"
     assert "## kept" in path.read_text() and "k=1" in path.read_text()
-
-
-def test_demo_writes_figures(tmp_path, capsys):
-    assert cli.main(["demo", "--out", str(tmp_path), "--rules", "3"]) == 0
-    assert (tmp_path / "membership.png").stat().st_size > 1000
-    assert (tmp_path / "rollout.png").stat().st_size > 1000
-    assert "done in" in capsys.readouterr().out
-
-
-def test_demo_rejects_bad_arguments():
-    with pytest.raises(SystemExit):
-        cli.main(["demo", "--rules", "99"])

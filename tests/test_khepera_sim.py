@@ -1,5 +1,5 @@
-"""The Khepera task against trusted references: native MuJoCo C, mj_ray, the documented sensor
-curves, and hand-written controllers that show the task needs memory.
+"""The Khepera simulation against trusted references: native MuJoCo C, and hand-written
+controllers that show the task needs memory (scenarios and sensors have their own files).
 
 Compile time dominates on CPU, so every MJX program here is one of three shared compilations:
 one run_policy program (a dispatcher policy covers all hand-written controllers and replayed
@@ -8,21 +8,20 @@ controls, on the eight-scenario world), one evaluate program (P = 2 controllers,
 """
 
 import dataclasses
-import itertools
-import json
 import math
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 
+from conftest import khepera_family
 from rfvjax import controller as C
 from rfvjax import delaunay
-from rfvjax.tasks.khepera import mjcf, native, policies, robot, scenario as S, sim
+from rfvjax.tasks.khepera import mjcf, native, policies, robot, sim
+from rfvjax.tasks.khepera import scenario as S
 
-FAMILY = S.family()
+FAMILY = khepera_family()
 WORLD8 = sim.make_world(FAMILY)
 CFG500 = sim.TaskConfig(steps=500)
 T_REPLAY = 300
@@ -63,108 +62,6 @@ def run(mode: str):
     if mode not in _RUNS:
         _RUNS[mode] = jax.tree.map(np.asarray, _run_all(WORLD8, MODES[mode]))
     return _RUNS[mode]
-
-
-# --- scenarios -----------------------------------------------------------------------------
-
-def test_family_is_the_papers_task():
-    assert [sc.name for sc in FAMILY] == ["".join(p) for p in itertools.product("LR", repeat=3)]
-    assert set(S.TRAIN) | set(S.HELD_OUT) == {sc.name for sc in FAMILY} and len(S.TRAIN) == 4
-    for sc in FAMILY:
-        assert FAMILY[0].same_walls(sc)
-        assert [t[0].upper() for t in sc.turns] == list(sc.name)
-        assert list(sc.lamp_on) == [t == "left" for t in sc.turns]
-        # Each lamp is out of sight (beyond 25 cm) at its own and every other intersection.
-        gap = np.linalg.norm(sc.lamps[:, None] - sc.intersections[None], axis=-1)
-        assert gap.min() > robot.LIGHT_RANGE + robot.RADIUS
-        # Geodesic distance: 0 at the target, the corridor route's length at the start (the route
-        # is 0.6 + 0.72 + 0.6 + 0.36 m between centres; the raster shortcut corners slightly).
-        assert S.geodesic(sc, sc.target[None])[0] == pytest.approx(0.0, abs=0.02)
-        assert 1.95 < sc.path_length < 2.28
-        assert sc.path_length < sc.max_distance
-    # A wrong first turn leads away from the target: 20 cm into the wrong branch is farther
-    # than the junction itself.
-    lll = FAMILY[0]
-    assert S.geodesic(lll, np.array([[0.2, 0.0]]))[0] > S.geodesic(lll, np.array([[0.0, 0.0]]))[0] + 0.15
-
-
-def test_scenario_files_round_trip_and_bad_files_are_refused(tmp_path):
-    sc = FAMILY[2]
-    S.save(tmp_path / "s.json", sc)
-    back = S.load(tmp_path / "s.json")
-    assert back.same_walls(sc) and back.name == sc.name and back.turns == sc.turns
-    np.testing.assert_array_equal(back.lamps, sc.lamps)
-    np.testing.assert_array_equal(back.start, sc.start)
-    good = S.to_dict(sc)
-
-    def bad(message, **change):
-        d = json.loads(json.dumps(good))
-        for k, v in change.items():
-            d[k] = v
-        with pytest.raises(S.ScenarioError, match=message):
-            S.from_dict(d)
-
-    bad("unknown key 'lamp'", lamp=[])
-    bad("start.pos: the robot .* inside or against walls", start={"pos": [0.0, 0.055], "heading": 90.0})
-    bad("target .* outside the arena bounds", target=[5.0, 0.0])
-    bad("intersections\\[0\\].turn: expected 'left' or 'right'", intersections=[{"pos": [0, 0], "turn": "up"}])
-    bad("walls: at least one wall", walls=[])
-    bad("walls\\[0\\]: has 3 entries", walls=[[0, 0, 1]])
-    bad("target: not reachable", target=[1.15, 0.0])  # outside the maze's corridors
-    (tmp_path / "nan.json").write_text(json.dumps(good).replace('"wall_thickness": 0.01', '"wall_thickness": NaN'))
-    with pytest.raises(S.ScenarioError, match="NaN is not allowed"):
-        S.load(tmp_path / "nan.json")
-    (tmp_path / "dup.json").write_text('{"format": 1, "format": 2}')
-    with pytest.raises(S.ScenarioError, match="duplicate key"):
-        S.load(tmp_path / "dup.json")
-    with pytest.raises(ValueError, match="unknown scenario 'XYZ'"):
-        S.family(["XYZ"])
-
-
-# --- sensors -------------------------------------------------------------------------------
-
-def test_planar_ray_caster_equals_mj_ray():
-    sc = FAMILY[0]
-    m = mjcf.model(sc)
-    d = mujoco.MjData(m)
-    mujoco.mj_forward(m, d)
-    rng = np.random.default_rng(0)
-    p = rng.uniform(sc.bounds[:2], sc.bounds[2:], (400, 2))
-    th = rng.uniform(-np.pi, np.pi, 400)
-    v = np.stack([np.cos(th), np.sin(th)], 1)
-    t = robot.cast(p, v, robot.wall_boxes(sc.walls, sc.wall_thickness))
-    ref = np.array([mujoco.mj_ray(m, d, np.array([*pi, 0.02]), np.array([*vi, 0.0]), None, 1, 1, np.zeros(1, np.int32))
-                    for pi, vi in zip(p, v)])
-    ref = np.where(ref < 0, np.inf, ref)
-    assert np.isfinite(ref).sum() > 300
-    np.testing.assert_allclose(t, ref, rtol=0, atol=1e-9)
-
-
-def test_sensor_curves_match_the_documented_model():
-    # Proximity: a C rangefinder facing a wall at known distances, through the documented curve.
-    sc = FAMILY[0]
-    m = mjcf.model(sc)
-    d = mujoco.MjData(m)
-    front = 0.055  # face of the wall ahead of J1 (0.06 minus half the thickness)
-    for gap in (0.0005, 0.01, 0.025, 0.049, 0.07):
-        d.qpos[:] = [0.0, front - 0.0245 - gap, math.pi / 2]  # S2/S3 sit 24.5 mm ahead of the centre
-        mujoco.mj_forward(m, d)
-        p = robot.proximity(d.sensordata.copy())
-        want = max(0.0, 1 - gap / 0.05) ** 2
-        assert p[2] == pytest.approx(want, abs=1e-9) and p[3] == pytest.approx(want, abs=1e-9)
-    # Light: one lamp in front of a sensor at known distances and angles.
-    xy, ax = np.zeros((1, 2)), np.array([[1.0, 0.0]])
-    on, vis = np.array([True]), np.array([True])
-    for dist, deg, want in ((0.1, 0, 0.6), (0.05, 30, math.cos(math.radians(45)) * 0.8), (0.1, 59, None),
-                            (0.1, 61, 0.0), (0.26, 0, 0.0), (0.01, 0, 0.96)):
-        lamp = np.array([[dist * math.cos(math.radians(deg)), dist * math.sin(math.radians(deg))]])
-        got = robot.light(xy, ax, lamp, on, vis)[0]
-        want = math.cos(1.5 * math.radians(deg)) * (1 - dist / 0.25) if want is None else want
-        assert got == pytest.approx(want, abs=1e-9)
-    assert robot.light(xy, ax, np.array([[0.1, 0.0]]), on, np.array([False]))[0] == 0.0  # hidden
-    assert robot.light(xy, ax, np.array([[0.1, 0.0]]), np.array([False]), vis)[0] == 0.0  # off
-    two = robot.light(xy, ax, np.array([[0.01, 0.0], [0.02, 0.0]]), np.array([True, True]), np.array([True, True]))
-    assert two[0] == 1.0  # clipped
 
 
 # --- MJX against native MuJoCo --------------------------------------------------------------
@@ -246,7 +143,7 @@ def test_fitness_bound_is_a_bound_and_is_below_the_papers_best():
 
 SPEC = sim.make_spec(capacity=16)
 CFG80 = sim.TaskConfig(steps=80)
-WORLD2 = sim.make_world(S.family(["LRL", "RRR"]))
+WORLD2 = sim.make_world(khepera_family(["LRL", "RRR"]))
 
 
 def _controllers():
@@ -264,6 +161,7 @@ def _controllers():
 _membership = jax.jit(delaunay.membership)
 
 
+@pytest.mark.slow
 def test_population_evaluation_matches_a_python_loop_over_native_mujoco():
     pop = _controllers()
     ev = sim.evaluate_jit(WORLD2, SPEC, pop, CFG80, record=True)
@@ -272,7 +170,7 @@ def test_population_evaluation_matches_a_python_loop_over_native_mujoco():
     assert tr["pose"].shape == (2, 2, 80, 3) and tr["h"].shape == (2, 2, 80, 1) and tr["inputs"].shape == (2, 2, 80, 5)
     np.testing.assert_allclose(ev.fitness, ev.per_scenario.mean(1))
     # Reference: native MuJoCo, and each step's memberships solved cold for all K rules.
-    scs = S.family(["LRL", "RRR"])
+    scs = khepera_family(["LRL", "RRR"])
     for p in range(2):
         env = native.NativeRobots(scs)
         x = env.reset()
@@ -288,6 +186,7 @@ def test_population_evaluation_matches_a_python_loop_over_native_mujoco():
         np.testing.assert_allclose(ev.per_scenario[p], env.fitness, rtol=2e-3, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_noise_needs_a_key_and_is_reproducible():
     noisy = sim.TaskConfig(steps=80, sensor_noise=0.05, motor_noise=0.1)
     pop = _controllers()
@@ -318,21 +217,7 @@ def test_top_down_plot_and_internal_unit_plot(tmp_path):
     assert (tmp_path / "top.png").stat().st_size > 10_000 and (tmp_path / "h.png").stat().st_size > 5_000
 
 
-def test_scenarios_command_writes_files_and_refuses_bad_ones(tmp_path, capsys):
-    from rfvjax import cli
-
-    assert cli.main(["scenarios", "--out", str(tmp_path), "--policy", "light_memory"]) == 0
-    out = capsys.readouterr().out
-    assert "| LRL |" in out and "left, right, left | left, right, left |" in out
-    assert (tmp_path / "RRL.png").stat().st_size > 10_000
-    assert S.load(tmp_path / "RRL.json").turns == ("right", "right", "left")
-    bad = json.loads((tmp_path / "RRL.json").read_text())
-    bad["start"]["pos"] = [0.0, 0.06]
-    (tmp_path / "bad.json").write_text(json.dumps(bad))
-    assert cli.main(["scenarios", str(tmp_path / "bad.json"), "--out", str(tmp_path / "b")]) == 1
-    assert "inside or against walls" in capsys.readouterr().err
-
-
+@pytest.mark.slow
 def test_benchmark_baseline_controller_and_native_loop():
     from benchmarks import bench_khepera as bk
 
@@ -345,5 +230,5 @@ def test_benchmark_baseline_controller_and_native_loop():
     mu = np.asarray(_membership(sites, active, jnp.asarray(I)))
     want = np.einsum("bk,bko->bo", mu, coeffs[None, :, :, 0] + np.einsum("koj,bj->bko", coeffs[:, :, 1:], I))
     np.testing.assert_allclose(ctrl(I.astype(np.float64)), want, atol=1e-4)
-    fit = bk.native_loop(S.family(["LRL"]), pop, steps=5, nthread=1)
+    fit = bk.native_loop(khepera_family(["LRL"]), pop, steps=5, nthread=1)
     assert fit.shape == (2,) and np.isfinite(fit).all()
