@@ -202,6 +202,12 @@ def _positive(name, cast=int):
     return parse
 
 
+def _positive_option(parser, flag: str, default, what: str = "", cast=int) -> None:
+    """Adds ``flag``: a positive number (:func:`_positive`) whose help states its default."""
+    parser.add_argument(flag, type=_positive(flag, cast), default=default,
+                        help=f"{what} (default {default})" if what else f"default {default}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``rfvjax`` argument parser; the experiments' defaults come from their ``run``."""
     import dataclasses
@@ -220,36 +226,28 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Evolves RFV controllers for the recurrent plant of the paper's section 5.1 "
                                     f"(defaults: the paper's protocol, {pl_run['runs']} runs x "
                                     f"{pl_run['generations']} generations).")
-    pl.add_argument("--runs", type=_positive("--runs"), default=pl_run["runs"],
-                    help=f"independent runs (default {pl_run['runs']})")
-    pl.add_argument("--generations", type=_positive("--generations"), default=pl_run["generations"],
-                    help=f"default {pl_run['generations']}")
-    pl.add_argument("--pop-size", type=_positive("--pop-size"), default=pl_run["pop_size"],
-                    help=f"default {pl_run['pop_size']}")
+    _positive_option(pl, "--runs", pl_run["runs"], "independent runs")
+    _positive_option(pl, "--generations", pl_run["generations"])
+    _positive_option(pl, "--pop-size", pl_run["pop_size"])
     pl.add_argument("--seed", type=int, default=pl_run["seed"])
     pl.add_argument("--out", default=pl_run["out"], help=f"output folder (default: {pl_run['out']})")
-    pl.add_argument("--chunk", type=_positive("--chunk"), default=pl_run["chunk"],
-                    help=f"generations per compiled call (default {pl_run['chunk']})")
+    _positive_option(pl, "--chunk", pl_run["chunk"], "generations per compiled call")
     pl.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
     pl.add_argument("--no-progress", action="store_true", help="no progress bar")
     ftd = {f.name: f.default for f in dataclasses.fields(FinetuneConfig)}
     ft = pl.add_argument_group("hybrid: Lamarckian fine-tuning of the consequents with Adam (beyond the paper)")
     ft.add_argument("--finetune", action="store_true", help="enable fine-tuning")
-    ft.add_argument("--ft-every", type=_positive("--ft-every"), default=ftd["every"],
-                    help=f"generations between (default {ftd['every']})")
-    ft.add_argument("--ft-steps", type=_positive("--ft-steps"), default=ftd["steps"],
-                    help=f"Adam steps (default {ftd['steps']})")
-    ft.add_argument("--ft-top", type=_positive("--ft-top"), default=ftd["top"],
-                    help=f"individuals per run (default {ftd['top']})")
-    ft.add_argument("--ft-lr", type=_positive("--ft-lr", float), default=ftd["learning_rate"],
-                    help=f"learning rate (default {ftd['learning_rate']})")
+    _positive_option(ft, "--ft-every", ftd["every"], "generations between")
+    _positive_option(ft, "--ft-steps", ftd["steps"], "Adam steps")
+    _positive_option(ft, "--ft-top", ftd["top"], "individuals per run")
+    _positive_option(ft, "--ft-lr", ftd["learning_rate"], "learning rate", cast=float)
     sc = sub.add_parser("scenarios", help="write the Khepera scenario family and plot a hand-written controller in it",
                         description="Writes the eight Khepera scenarios as JSON files (or loads yours) and a "
                                     "top-down PNG of each, with the trajectory of a hand-written controller.")
     sc.add_argument("files", nargs="*", help="scenario files to check and plot (default: the generated family)")
     sc.add_argument("--out", default="results/scenarios", help="output folder (default: results/scenarios)")
     sc.add_argument("--policy", default="light_memory", choices=["light_memory", "memoryless", "braitenberg"])
-    sc.add_argument("--steps", type=_positive("--steps"), default=500, help="control steps (default 500)")
+    _positive_option(sc, "--steps", 500, "control steps")
     kh_run, red, full = _defaults(khepera.run), khepera.REDUCED, khepera.FULL
     kh = sub.add_parser("khepera", help="the paper's evolutionary-robotics experiment (Table 2)",
                         description="Evolves RFV controllers for the Khepera light-signal task of the paper's "
@@ -263,19 +261,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"independent runs per condition (default {red['runs']}; {full['runs']} with --full)")
     kh.add_argument("--generations", type=_positive("--generations"),
                     help=f"default {red['generations']}; {full['generations']} with --full")
-    kh.add_argument("--pop-size", type=_positive("--pop-size"), default=kh_run["pop_size"],
-                    help=f"default {kh_run['pop_size']}")
+    _positive_option(kh, "--pop-size", kh_run["pop_size"])
     kh.add_argument("--seed", type=int, default=kh_run["seed"])
     kh.add_argument("--out", default=kh_run["out"], help=f"output folder (default: {kh_run['out']})")
     kh.add_argument("--apriori", metavar="RULEFILE", help="a-priori rules (default: the paper's Table 3, shipped)")
     kh.add_argument("--conditions", nargs="+", choices=list(khepera.CONDITIONS), default=list(kh_run["conditions"]),
                     help="which conditions to run (default: " + " ".join(kh_run["conditions"]) + ")")
-    kh.add_argument("--steps", type=_positive("--steps"), default=kh_run["steps"],
-                    help=f"control steps per scenario (default {kh_run['steps']})")
-    kh.add_argument("--eval-steps", type=_positive("--eval-steps"), default=kh_run["eval_steps"],
-                    help=f"steps of the final evaluation on all eight scenarios (default {kh_run['eval_steps']})")
-    kh.add_argument("--chunk", type=_positive("--chunk"), default=kh_run["chunk"],
-                    help=f"generations per compiled call (default {kh_run['chunk']})")
+    _positive_option(kh, "--steps", kh_run["steps"], "control steps per scenario")
+    _positive_option(kh, "--eval-steps", kh_run["eval_steps"], "steps of the final evaluation on all eight scenarios")
+    _positive_option(kh, "--chunk", kh_run["chunk"], "generations per compiled call")
     kh.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_*.npz")
     kh.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
