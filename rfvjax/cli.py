@@ -1,4 +1,4 @@
-"""Command line: ``rfvjax demo``, ``rfvjax plant``, ``rfvjax scenarios`` and ``rfvjax khepera``."""
+"""Command line: ``rfvjax demo``, ``rfvjax plant``, ``rfvjax scenarios``, ``rfvjax khepera`` and ``rfvjax rules``."""
 
 from __future__ import annotations
 
@@ -147,6 +147,118 @@ def _plant(args) -> int:
     return 0
 
 
+# The rule files of an `rfvjax khepera` results folder, in the order `rfvjax rules FOLDER` prints them.
+_BEST_FILES = ("best_plain.json", "best_apriori.json")
+
+
+def _rule_files(path: Path) -> list[Path]:
+    """A rule file, or the best controllers of a results folder (those of :data:`_BEST_FILES` it has)."""
+    if not path.is_dir():
+        return [path]
+    found = [path / f for f in _BEST_FILES if (path / f).is_file()]
+    if not found:
+        raise DataFileError(f"{path}: a folder without {' or '.join(_BEST_FILES)} (not an `rfvjax khepera` "
+                            "results folder)")
+    return found
+
+
+def _trajectory_scenario(what: str):
+    """``--trajectory``: a scenario of the Khepera family by name, or a scenario file."""
+    from rfvjax.tasks.khepera import maze, scenario
+
+    names = maze.TRAIN + maze.HELD_OUT
+    if what in names:
+        return maze.family([what])[0]
+    if Path(what).suffix.lower() == ".json" or Path(what).exists():
+        return scenario.load(what)
+    raise DataFileError(f"--trajectory {what!r}: neither a scenario of the Khepera family ({', '.join(sorted(names))}) "
+                        "nor a scenario file")
+
+
+def _rules(args) -> int:
+    from rfvjax import describe, rules
+
+    try:
+        loaded = []
+        for f in _rule_files(Path(args.file)):
+            spec, ctrl = rules.load(f)
+            loaded.append((f, spec, ctrl, describe.names_of(f, spec)))  # valid: rules.load has checked it
+    except BAD_FILE_ERRORS as e:
+        return _fail("rules", e)
+    if args.trajectory is None:
+        print("\n\n".join(f"{f}:\n{describe.rule_text(spec, ctrl, names)}" for f, spec, ctrl, names in loaded))
+        return 0
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from rfvjax.controller import Controller, normalize_inputs
+    from rfvjax.tasks.khepera import sim, turns_taken
+
+    khepera_shape = (5, 2, 1)  # [L, C, R, B, G] -> motors v1, v2, one internal unit (sim.make_spec)
+    for f, spec, _, _ in loaded:
+        if (spec.n_inputs, spec.n_outputs, spec.n_internal) != khepera_shape:
+            return _fail("rules", DataFileError(
+                f"{f}: --trajectory runs Khepera scenarios only, for controllers with 5 inputs, 2 outputs and 1 "
+                f"internal unit; this one has {spec.n_inputs}, {spec.n_outputs} and {spec.n_internal}"))
+    # The simulator's spec (its inputs are already in [0, 1]); rules act on normalised inputs, so
+    # a file's own bounds do not change what its rules do here. One capacity for all: one batch.
+    sim_spec = sim.make_spec(capacity=max(spec.capacity for _, spec, _, _ in loaded))
+    try:
+        sc = _trajectory_scenario(args.trajectory)
+        world = sim.make_world([sc])
+        ctrls = [rules.load(f, spec=sim_spec)[1] for f, _, _, _ in loaded]
+    except (*BAD_FILE_ERRORS, ValueError) as e:  # ValueError: make_world refuses an arena MJX cannot serve
+        return _fail("rules", e)
+    pop = Controller(*(jnp.stack([jnp.asarray(getattr(c, k)) for c in ctrls]) for k in Controller._fields))
+    print(f"compiling and running {len(ctrls)} robot(s) on {sc.name or args.trajectory} for {args.steps} steps...",
+          file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    ev = sim.evaluate_jit(world, sim_spec, pop, sim.TaskConfig(steps=args.steps), record=True)
+    tr = jax.tree.map(lambda a: np.asarray(a)[:, 0], ev.trajectory)  # the one scenario
+    print(f"simulated in {time.perf_counter() - t0:.0f} s; computing the memberships...", file=sys.stderr, flush=True)
+    norm = jax.vmap(lambda x, h: normalize_inputs(sim_spec, x, h))
+    figs = []
+    for i, ((f, spec, ctrl, names), c) in enumerate(zip(loaded, ctrls)):
+        # The path ends at the first bump: the fitness stops there, and a robot against a wall is
+        # not where the rules are meant to be read. alive[t] is the state before step t.
+        T = max(int(tr["alive"][i].sum()), 1)
+        # Step t's query is I = x(t) : h(t - 1), the internal unit fed back (0 before the first step).
+        h_prev = np.concatenate([np.zeros((1, 1), tr["h"].dtype), tr["h"][i, :T - 1]])
+        I = np.asarray(norm(jnp.asarray(tr["inputs"][i, :T]), jnp.asarray(h_prev)))
+        stats = describe.firing(sim_spec, c, I)
+        bumped = bool(np.asarray(ev.bumped)[i, 0])
+        bump = f"bumped after {T} steps" if bumped else "no bump"
+        want = ", ".join(sc.turns)
+        took = ", ".join("not reached" if t is None else str(t) for t in turns_taken(sc, tr["pose"][i, :T, :2]))
+        print(f"{f}:\n{describe.rule_text(spec, ctrl, names)}\n\n"
+              f"On {sc.name or args.trajectory}, {args.steps} steps: fitness {float(ev.fitness[i]):.4f}, {bump}; "
+              f"turns taken: {took or 'none'} (wanted: {want}). Firing over the {stats['steps']} steps before "
+              f"{'the bump' if bumped else 'the end'}:\n{describe.firing_table(stats)}"
+              + ("\n" if i < len(loaded) - 1 else ""))
+        figs.append((f, stats))
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from rfvjax.experiments.common import savefig
+
+        fig, axes = plt.subplots(len(figs), 1, figsize=(9, 3.2 * len(figs)), squeeze=False)
+        for ax, (f, stats) in zip(axes[:, 0], figs):
+            describe.plot_firing(stats, ax=ax, title=f"{Path(f).name} on {sc.name or args.trajectory}: "
+                                                     "membership of each rule")
+        fig.tight_layout()
+        try:
+            savefig(fig, Path(args.plot))
+        except OSError as e:
+            return _fail("rules", e)
+        print(f"wrote {args.plot}")
+    return 0
+
+
 def _fail(command: str, error: Exception) -> int:
     """One line on stderr for a bad input file (no traceback); the exit status of every such error."""
     print(f"rfvjax {command}: {error}", file=sys.stderr)
@@ -272,6 +384,18 @@ def build_parser() -> argparse.ArgumentParser:
     _positive_option(kh, "--chunk", kh_run["chunk"], "generations per compiled call")
     kh.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_*.npz")
     kh.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ru = sub.add_parser("rules", help="print a rule base as if-then text; with --trajectory, how much each rule fires",
+                        description="Prints the rules of a rule file (or of the best controllers of an `rfvjax "
+                                    "khepera` results folder) as if-then text with the input and output names. "
+                                    "With --trajectory, runs each controller in a Khepera scenario and prints each "
+                                    "rule's share of the membership weight along the path.")
+    ru.add_argument("file", metavar="FILE", help="a rule file, or a results folder (its best_plain.json and "
+                                                 "best_apriori.json)")
+    ru.add_argument("--trajectory", metavar="SCENARIO",
+                    help="a Khepera scenario: a name of the family (LLL, LLR, ..., RRR) or a scenario file")
+    _positive_option(ru, "--steps", kh_run["eval_steps"], "control steps of the trajectory (the experiment's "
+                                                         "final evaluation)")
+    ru.add_argument("--plot", metavar="PNG", help="with --trajectory: a figure of each rule's membership over time")
     return ap
 
 
@@ -296,6 +420,15 @@ def main(argv=None) -> int:
             ap.error("--ft-top cannot exceed --pop-size")
         _use_all_cores()
         return _plant(args)
+    if args.command == "rules":
+        if args.plot and not args.trajectory:
+            ap.error("--plot needs --trajectory")
+        if args.trajectory:
+            from rfvjax import xla
+
+            xla.configure()  # MJX batch-invariant: the fitness is the experiment's bits
+            _import_mjx_quietly()
+        return _rules(args)
     if args.command == "demo":
         if not 0 <= args.rules <= 12:
             ap.error("--rules must be between 0 and 12")
