@@ -393,8 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "best_apriori.json)")
     ru.add_argument("--trajectory", metavar="SCENARIO",
                     help="a Khepera scenario: a name of the family (LLL, LLR, ..., RRR) or a scenario file")
-    _positive_option(ru, "--steps", kh_run["eval_steps"], "control steps of the trajectory (the experiment's "
-                                                         "final evaluation)")
+    _positive_option(ru, "--steps", kh_run["eval_steps"], "control steps of the trajectory, as in the experiment's "
+                                                         "final evaluation")
     ru.add_argument("--plot", metavar="PNG", help="with --trajectory: a figure of each rule's membership over time")
     return ap
 
