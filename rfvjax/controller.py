@@ -52,8 +52,12 @@ class ControllerSpec:
     internal_low: tuple = ()  # (r,) default 0
     internal_high: tuple = ()  # (r,) default 1
     refactor_every: int = 64  # rebuild the LP basis inverse this often in rollouts
+    # How memberships extend beyond the sites' convex hull (rfvjax.delaunay.OUT_OF_HULL): part
+    # of what a controller computes, so rule files store it and resumed runs check it.
+    out_of_hull: str = delaunay.DEFAULT_OUT_OF_HULL
 
     def __post_init__(self):
+        delaunay.check_out_of_hull(self.out_of_hull)
         for name in ("n_inputs", "n_outputs", "n_internal", "capacity", "refactor_every"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or v < 0:
@@ -125,7 +129,7 @@ def normalize_inputs(spec: ControllerSpec, x: jax.Array, h: jax.Array) -> jax.Ar
 
 def prepare(spec: ControllerSpec, ctrl: Controller) -> delaunay.SiteSet:
     """The controller's site set, ready for repeated membership solves."""
-    return delaunay.build(ctrl.sites, ctrl.active)
+    return delaunay.build(ctrl.sites, ctrl.active, spec.out_of_hull)
 
 
 def init_state(spec: ControllerSpec, ctrl: Controller, ss: delaunay.SiteSet, x0: jax.Array,

@@ -5,14 +5,15 @@ meant to be written by hand (a-priori knowledge, paper Table 3) as well as by :f
 :func:`load` checks everything and reports the first problem with its location, before any
 array is built: a file either loads completely or raises :class:`RuleFileError`.
 
-Format (version 1), a single JSON object::
+Format (version 2), a single JSON object::
 
     {
       "format": "rfvjax-rules",
-      "version": 1,
+      "version": 2,
       "description": "optional free text",
       "spec": {
         "n_inputs": 5, "n_outputs": 2, "n_internal": 1, "capacity": 32,
+        "out_of_hull": "least-virtual",                         # or "large-simplex"
         "input_low": [0.0, ...], "input_high": [1.0, ...],      # n_inputs numbers each
         "internal_low": [0.0], "internal_high": [1.0],          # n_internal numbers each
         "input_names": ["L", ...],                              # optional, n_inputs strings
@@ -36,6 +37,10 @@ coefficient row ``i`` gives output ``O_i = a_0 + sum_j a_j I_j`` with the output
 
 Rules:
 
+* ``out_of_hull`` names how memberships extend beyond the sites' convex hull
+  (:data:`rfvjax.delaunay.OUT_OF_HULL`): it changes what the rules compute, so it is part of the
+  file. Version 1 files (still read; the a-priori file is one) have no such key and mean
+  ``"least-virtual"``, the only rule there was.
 * Every key listed above is required except ``description`` and the three ``*_names`` lists;
   any other key, at any level, is an error (a typo must not be silently ignored).
 * Numbers are JSON integers or floats; ``true``/``false`` are not numbers, and ``NaN``,
@@ -46,8 +51,10 @@ Rules:
 * Names and the description are checked but not returned by :func:`load`; ``refactor_every`` is
   not stored (pass ``spec=`` to keep a non-default value).
 * When :func:`load` is given a ``spec``, the file must match its ``n_inputs``, ``n_outputs`` and
-  ``n_internal``; the given spec (its capacity, bounds and ``refactor_every``) is what is
-  returned, and its capacity must hold all the rules. Bounds may differ on purpose: rules act on
+  ``n_internal``, and a version 2 file its ``out_of_hull`` (a version 1 file states no rule and
+  takes the spec's: hand-written knowledge such as Table 3 is meant for any); the given spec
+  (its capacity, bounds and ``refactor_every``) is what is returned, and its capacity must hold
+  all the rules. Bounds may differ on purpose: rules act on
   normalised inputs, so the same rules can drive a robot whose raw sensors have other ranges.
 
 Floats are written as Python ``float`` reprs, so every float32 or float64 value reads back
@@ -67,11 +74,13 @@ import numpy as np
 from rfvjax.jsonio import DataFileError, atomic_write, read_json
 from rfvjax.jsonio import array as _array, int_ as _int, kind as _kind, number as _number, object_ as _object
 from rfvjax.controller import Controller, ControllerSpec
+from rfvjax.delaunay import DEFAULT_OUT_OF_HULL, OUT_OF_HULL
 
 __all__ = ["FORMAT", "VERSION", "RuleFileError", "to_dict", "from_dict", "save", "load", "apriori_khepera_path"]
 
 FORMAT = "rfvjax-rules"
-VERSION = 1
+VERSION = 2
+READS = (1, 2)  # versions load() accepts
 
 _TOP_REQUIRED = ("format", "version", "spec", "rules")
 _TOP_OPTIONAL = ("description",)
@@ -102,12 +111,16 @@ def _parse_checked(d: Any, spec: ControllerSpec | None):
     _object(d, "top level", _TOP_REQUIRED, _TOP_OPTIONAL)
     if d["format"] != FORMAT:
         raise RuleFileError(f"format: expected {FORMAT!r}, got {d['format']!r}")
-    if isinstance(d["version"], bool) or d["version"] != VERSION:
-        raise RuleFileError(f"version: expected {VERSION}, got {d['version']!r}")
+    if isinstance(d["version"], bool) or d["version"] not in READS:
+        raise RuleFileError(f"version: expected one of {', '.join(map(str, READS))}, got {d['version']!r}")
+    v1 = d["version"] == 1
     if "description" in d and not isinstance(d["description"], str):
         raise RuleFileError(f"description: expected a string, got {_kind(d['description'])}")
 
-    s = _object(d["spec"], "spec", _SPEC_INTS + _SPEC_BOUNDS, _NAME_KEYS)
+    s = _object(d["spec"], "spec", _SPEC_INTS + _SPEC_BOUNDS + (() if v1 else ("out_of_hull",)), _NAME_KEYS)
+    rule = DEFAULT_OUT_OF_HULL if v1 else s["out_of_hull"]
+    if rule not in OUT_OF_HULL:
+        raise RuleFileError(f"spec.out_of_hull: expected one of {', '.join(map(repr, OUT_OF_HULL))}, got {rule!r}")
     dims = {k: _int(s[k], f"spec.{k}", 1 if k == "capacity" else 0) for k in _SPEC_INTS}
     bounds = {}
     for k in _SPEC_BOUNDS:
@@ -121,7 +134,7 @@ def _parse_checked(d: Any, spec: ControllerSpec | None):
                 if not isinstance(name, str):
                     raise RuleFileError(f"spec.{k}[{i}]: expected a string, got {_kind(name)}")
     try:
-        file_spec = ControllerSpec(**dims, **bounds)
+        file_spec = ControllerSpec(**dims, **bounds, out_of_hull=rule)
     except ValueError as e:  # dimension combinations and low < high are ControllerSpec's to judge
         raise RuleFileError(f"spec: {e}") from None
 
@@ -129,6 +142,9 @@ def _parse_checked(d: Any, spec: ControllerSpec | None):
         for k in ("n_inputs", "n_outputs", "n_internal"):
             if getattr(spec, k) != dims[k]:
                 raise RuleFileError(f"spec.{k}: the file has {dims[k]} but the given spec has {getattr(spec, k)}")
+        if not v1 and rule != spec.out_of_hull:
+            raise RuleFileError(f"spec.out_of_hull: the file's rules were made for {rule!r} but the given spec has "
+                                f"{spec.out_of_hull!r}")
     target = file_spec if spec is None else spec
 
     rules = _array(d["rules"], "rules")
@@ -197,6 +213,7 @@ def to_dict(spec: ControllerSpec, ctrl: Controller, names: dict | None = None,
         raise ValueError(f"controller shapes {sites.shape}, {coeffs.shape}, {active.shape}, {frozen.shape} do not "
                          f"match the spec ({K}, {n}), ({K}, {o}, {n + 1}), ({K},), ({K},)")
     s = {k: int(getattr(spec, k)) for k in _SPEC_INTS}  # a spec may hold numpy ints
+    s["out_of_hull"] = spec.out_of_hull
     s.update({k: [float(v) for v in getattr(spec, k)] for k in _SPEC_BOUNDS})
     for k, v in (names or {}).items():
         if k not in _NAME_KEYS:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["scipy_membership", "scipy_membership_and_simplex", "python_closed_loop"]
+__all__ = ["scipy_membership", "scipy_membership_and_simplex", "scipy_large_simplex_membership", "python_closed_loop"]
 
 
 def scipy_membership(sites: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -67,3 +67,27 @@ def python_closed_loop(sites, coeffs, active, yr, lo=-2.5, hi=2.5):
         yp, yp_prev = yp * yp_prev * (yp + 2.5) / (1 + yp * yp + yp_prev * yp_prev) + u, yp
         out[t] = yp
     return out
+
+
+def scipy_large_simplex_membership(sites: np.ndarray, x: np.ndarray, margin: float = 2.0) -> np.ndarray:
+    """Memberships (Q, K) under the paper's "very large triangle": scipy's Delaunay of the sites
+    together with the vertices of the simplex ``{z >= -margin, sum(z + margin) <= n (1 + margin)
+    + margin}`` around the unit cube (restated here, not imported), whose vertices carry no rule;
+    the sites' barycentric weights are renormalised to sum to 1. Defined on the whole cube."""
+    from scipy.spatial import Delaunay
+
+    K, n = sites.shape
+    side = n * (1.0 + margin) + margin
+    v0 = -margin * np.ones(n)
+    pts = np.vstack([sites, v0, v0 + side * np.eye(n)])
+    tri = Delaunay(pts)
+    s = tri.find_simplex(x)
+    if np.any(s < 0):
+        raise ValueError("a query lies outside the large simplex")
+    T = tri.transform[s]
+    b = np.einsum("qij,qj->qi", T[:, :n, :], x - T[:, n, :])
+    bc = np.c_[b, 1.0 - b.sum(1)]
+    full = np.zeros((len(x), K + n + 1))
+    np.put_along_axis(full, tri.simplices[s], bc, 1)
+    mu = np.maximum(full[:, :K], 0.0)
+    return mu / mu.sum(1, keepdims=True)

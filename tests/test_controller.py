@@ -118,7 +118,38 @@ def test_table3_apriori_rules_behave_as_described():
     np.testing.assert_allclose(np.asarray(hs)[:, 0], [1, 1, 0, 0], atol=1e-5)
 
 
+_OUT_OF_HULL = ["least-virtual", "large-simplex"]
+
+
+@pytest.mark.parametrize("rule", _OUT_OF_HULL)
+def test_table3_flag_latch_is_the_stated_tie_break(rule):
+    """The four Table 3 sites with C = 0 are the corners of a square in (G, y1): co-circular, so
+    two triangulations are Delaunay. The one stated in rfvjax.delaunay (the diagonal from
+    (G, y1) = (1, 0) to (0, 1)) gives the latch y1' = min(1, y1 + G) of the paper's text ("set
+    to 1 when light is present, the previous value if no light is measured"); the other
+    diagonal would give y1' = max(G, y1), which never climbs above the lamp's reading."""
+    spec, ctrl = rules.load(apriori_path(), spec=C.ControllerSpec(5, 2, 1, 32, out_of_hull=rule))
+    g = np.linspace(0.0, 1.0, 9, dtype=np.float32)
+    G, Y = (a.ravel() for a in np.meshgrid(g, g, indexing="ij"))
+    x = np.zeros((G.size, 5), np.float32)
+    x[:, 4] = G
+
+    def one(xx, h):
+        ss = C.prepare(spec, ctrl)
+        return C.step(spec, ctrl, ss, C.init_state(spec, ctrl, ss, xx, h), xx)[1].h[0]
+
+    h = np.asarray(jax.jit(jax.vmap(one))(jnp.asarray(x), jnp.asarray(Y[:, None])))
+    np.testing.assert_allclose(h, np.minimum(1.0, Y + G), atol=1e-5)
+    # The triangulation itself: (G, y1) = (0.5, 0.25) lies in the triangle of corners 00, 10, 01.
+    mu = np.asarray(C.delaunay.membership(ctrl.sites, ctrl.active, jnp.array([0, 0, 0, 0, 0.5, 0.25]),
+                                          out_of_hull=rule))
+    np.testing.assert_allclose(mu[:4], [0.25, 0.25, 0.5, 0.0], atol=1e-6)  # sites 00, 01, 10, 11 in (G, y1)
+    assert not np.any(mu[4:])
+
+
 def test_spec_validation():
+    with pytest.raises(ValueError, match="out_of_hull must be one of 'least-virtual', 'large-simplex'"):
+        C.ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=4, out_of_hull="nearest")
     with pytest.raises(ValueError, match="input_low"):
         C.ControllerSpec(n_inputs=2, n_outputs=1, n_internal=0, capacity=4, input_low=(0.0,), input_high=(1.0, 1.0))
     with pytest.raises(ValueError, match="strictly below"):

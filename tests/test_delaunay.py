@@ -11,12 +11,13 @@ from hypothesis import example, given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
 from conftest import scipy_membership
+from rfvjax.testing import scipy_large_simplex_membership
 from rfvjax import delaunay
 from rfvjax.delaunay import membership, membership_info, membership_trajectory
 
 CAP = 40  # one capacity for every oracle case: fewer compilations, and padding is exercised
 Q = 2000
-_info = jax.jit(membership_info)
+_info = jax.jit(membership_info, static_argnames=("chunk", "out_of_hull"))
 
 
 def _inside_queries(rng, sites, q):
@@ -60,6 +61,32 @@ def test_matches_scipy_delaunay(n, x64):
             assert err <= tol, f"K={K}: max error {err:.2e}"
             if x64:  # same simplex: the same vertex set carries the weight
                 assert np.array_equal(mu[:, :K] > 1e-7, ref > 1e-7)
+
+
+# The paper's "very large triangle" taken literally: its oracle is scipy's Delaunay of the sites
+# together with the bounding simplex's vertices, on the whole cube (inside and outside the hull).
+@pytest.mark.parametrize("n, x64", [(2, True), (6, False), pytest.param(3, False, marks=_SLOW),
+                                    pytest.param(6, True, marks=_SLOW)],
+                         ids=lambda v: {True: "float64", False: "float32"}.get(v, str(v)))
+def test_large_simplex_rule_matches_scipy_with_the_bounding_vertices(n, x64):
+    rng = np.random.default_rng(10 + n)
+    tol = 1e-9 if x64 else 1e-4
+    with jax.enable_x64(x64):
+        dt = jnp.float64 if x64 else jnp.float32
+        for K in sorted({n + 2, 25, CAP}):
+            sites = rng.random((K, n))
+            x = np.concatenate([rng.random((Q // 2, n)), _inside_queries(rng, sites, Q // 2)])
+            ref = scipy_large_simplex_membership(sites, x)
+            s, a = _padded(sites)
+            mu, info = _info(jnp.asarray(s, dt), jnp.asarray(a), jnp.asarray(x, dt), out_of_hull="large-simplex")
+            mu = np.asarray(mu, np.float64)
+            assert bool(np.all(info.converged)), "iteration cap hit"
+            assert np.all(mu[:, K:] == 0.0)
+            err = np.abs(mu[:, :K] - ref).max()
+            assert err <= tol, f"K={K}: max error {err:.2e}"
+            # It is another function than the default rule's, inside the hull too.
+            lv = np.asarray(_info(jnp.asarray(s, dt), jnp.asarray(a), jnp.asarray(x, dt))[0], np.float64)
+            assert np.abs(lv - mu).max() > 0.1
 
 
 # ---------------------------------------------------------------- properties (hypothesis)
@@ -165,17 +192,19 @@ def _simplices_overlap(sites, mu):
 
 # The fast tier keeps the 2-D families (the a-priori flag's square is one); each further
 # dimension is a compilation of its own.
+@pytest.mark.parametrize("rule", ["least-virtual", "large-simplex"])
 @pytest.mark.parametrize("name,sites", [(name, s) if s.shape[1] == 2 else pytest.param(name, s, marks=_SLOW)
                                         for name, s in _degenerate_families()],
                          ids=lambda v: v if isinstance(v, str) else "")
-def test_degenerate_sets_are_consistent_and_continuous(name, sites):
+def test_degenerate_sets_are_consistent_and_continuous(name, sites, rule):
     rng = np.random.default_rng(1)
     K, n = sites.shape
     s, a = _padded(sites, 32)
+    info_of = lambda s_, a_, x_: _info(s_, a_, x_, out_of_hull=rule)  # noqa: E731
     with jax.enable_x64(True):
         # Consistency: all queries see one triangulation (no two used simplices overlap).
         x = rng.random((Q, n))
-        mu, info = _info(jnp.asarray(s), jnp.asarray(a), jnp.asarray(x))
+        mu, info = info_of(jnp.asarray(s), jnp.asarray(a), jnp.asarray(x))
         mu = np.asarray(mu)[:, :K]
         assert bool(np.all(info.converged))
         _check_partition(mu)
@@ -185,14 +214,14 @@ def test_degenerate_sets_are_consistent_and_continuous(name, sites):
         p0, p1 = rng.random((2, 4, n))
         t = np.linspace(0, 1, Q // 4)[:, None]
         path = np.concatenate([(1 - t) * a0 + t * b0 for a0, b0 in zip(p0, p1)])
-        mu_p, _ = _info(jnp.asarray(s), jnp.asarray(a), jnp.asarray(path))
+        mu_p, _ = info_of(jnp.asarray(s), jnp.asarray(a), jnp.asarray(path))
         mu_p = np.asarray(mu_p).reshape(4, Q // 4, -1)
         step = np.linalg.norm(p1 - p0, axis=1).max() / (Q // 4 - 1)
         jump = np.abs(np.diff(mu_p, axis=1)).max()
         assert jump < 50 * step, f"membership jumps by {jump:.3g} over a step of {step:.3g}"
     if name.startswith(("cube", "grid")) and "random" not in name:
         # float32 breaks the ties the same way as float64.
-        mu32, _ = _info(jnp.asarray(s, jnp.float32), jnp.asarray(a), jnp.asarray(x, jnp.float32))
+        mu32, _ = info_of(jnp.asarray(s, jnp.float32), jnp.asarray(a), jnp.asarray(x, jnp.float32))
         np.testing.assert_allclose(np.asarray(mu32)[:, :K], mu, atol=1e-4)
 
 

@@ -198,6 +198,21 @@ def test_checkpoint_resume_is_bit_identical(tmp_path):
         evolve(3, fitness1, CFG1, generations=8, chunk=2, progress=False, checkpoint=path, resume=True)
 
 
+def test_checkpoint_settings_added_later_default_for_older_files(tmp_path):
+    path = tmp_path / "old.npz"
+    carry = {"x": jnp.arange(3.0)}
+    checkpoint.save(path, carry, 2, meta={"chunk": 1})  # written before out_of_hull was recorded
+    missing = {"out_of_hull": "least-virtual"}
+    got, gen, _, _ = checkpoint.load(path, carry, expect={"chunk": 1, "out_of_hull": "least-virtual"}, missing=missing)
+    assert gen == 2 and np.array_equal(np.asarray(got["x"]), [0.0, 1.0, 2.0])
+    with pytest.raises(checkpoint.CheckpointError, match="out_of_hull='least-virtual'; this run has "
+                                                         "out_of_hull='large-simplex'"):
+        checkpoint.load(path, carry, expect={"out_of_hull": "large-simplex"}, missing=missing)
+    checkpoint.save(path, carry, 2, meta={"chunk": 1, "out_of_hull": "large-simplex"})
+    with pytest.raises(checkpoint.CheckpointError, match="different configuration"):
+        checkpoint.load(path, carry, expect={"out_of_hull": "least-virtual"}, missing=missing)
+
+
 @pytest.mark.slow
 def test_apriori_rules_survive_evolution():
     apriori = _individual(0, 0, 4)

@@ -181,8 +181,8 @@ BAD = {
     "string for number": (_set(["rules", 0, "site", 0], "0.5"), r"expected a number, got a string"),
     "number for bool": (_set(["rules", 0, "frozen"], 1), r"rules\[0\]\.frozen: expected true or false"),
     "wrong format": (_set(["format"], "rfv"), "format: expected 'rfvjax-rules'"),
-    "wrong version": (_set(["version"], 2), "version: expected 1, got 2"),
-    "version true": (_set(["version"], True), "version: expected 1, got True"),
+    "wrong version": (_set(["version"], 3), "version: expected one of 1, 2, got 3"),
+    "version true": (_set(["version"], True), "version: expected one of 1, 2, got True"),
     "rules not array": (_set(["rules"], {}), "rules: expected an array, got an object"),
     "low above high": (_set(["spec", "internal_low"], [3.0]), "spec: internal_low must be finite and strictly below"),
     "zero capacity": (_set(["spec", "capacity"], 0), r"spec\.capacity: must be >= 1"),
@@ -190,6 +190,10 @@ BAD = {
     "float32 overflow": (_set(["rules", 1, "coeffs", 0, 0], 1e300), r"rules\[1\]\.coeffs: a value overflows float32"),
     "name count": (_set(["spec", "output_names"], ["a", "b"]), r"spec\.output_names: has 2 entries, expected 1"),
     "description type": (_set(["description"], 3), "description: expected a string"),
+    "unknown out-of-hull rule": (_set(["spec", "out_of_hull"], "nearest"),
+                                 "spec.out_of_hull: expected one of 'least-virtual', 'large-simplex', got 'nearest'"),
+    "v2 without out-of-hull rule": (_delete(["spec", "out_of_hull"]), "spec: missing key 'out_of_hull'"),
+    "v1 with out-of-hull rule": (_set(["version"], 1), "spec: unknown key 'out_of_hull'"),
 }
 
 
@@ -241,6 +245,34 @@ def test_given_spec_must_match(tmp_path):
         rules.load(path, spec=ControllerSpec(2, 2, 1, 4))
     with pytest.raises(RuleFileError, match="3 rules exceed the given spec's capacity 2"):
         rules.load(path, spec=ControllerSpec(2, 1, 1, 2))
+
+
+def test_out_of_hull_rule_is_stored_and_checked(tmp_path):
+    spec = ControllerSpec(2, 1, 1, 4, out_of_hull="large-simplex")
+    path = tmp_path / "r.json"
+    rules.save(path, spec, _controller(spec, 3))
+    d = json.loads(path.read_text())
+    assert d["version"] == 2 and d["spec"]["out_of_hull"] == "large-simplex"
+    assert rules.load(path)[0].out_of_hull == "large-simplex"
+    # Rules made for one extension compute something else under the other: refused.
+    with pytest.raises(RuleFileError, match="made for 'large-simplex' but the given spec has 'least-virtual'"):
+        rules.load(path, spec=ControllerSpec(2, 1, 1, 4))
+
+
+def test_version_1_files_load_with_the_least_virtual_rule(tmp_path):
+    d = _valid()
+    d["version"] = 1
+    del d["spec"]["out_of_hull"]
+    path = tmp_path / "v1.json"
+    path.write_text(json.dumps(d))
+    spec, ctrl = rules.load(path)
+    assert spec.out_of_hull == "least-virtual"
+    np.testing.assert_array_equal(_bits(ctrl.sites), _bits(rules.from_dict(_valid())[1].sites))
+    # A version 1 file states no rule: it takes the given spec's (the a-priori file is one).
+    other = ControllerSpec(2, 1, 1, 4, out_of_hull="large-simplex")
+    assert rules.load(path, spec=other)[0] is other
+    assert rules.load(apriori_path(), spec=ControllerSpec(5, 2, 1, 32, out_of_hull="large-simplex"))[0].out_of_hull \
+        == "large-simplex"
 
 
 # ---- atomic save ------------------------------------------------------------------------------

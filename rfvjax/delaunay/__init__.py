@@ -21,12 +21,29 @@ sites are active:
 * Outside the hull some weight stays on virtual vertices; we renormalise the real-site weights.
   The result is continuous, non-negative and sums to 1 over the real sites (see
   :func:`membership`).
+* **The out-of-hull rule** is a choice (:data:`OUT_OF_HULL`, a :class:`rfvjax.controller.ControllerSpec` field
+  stored in rule files). The paper says only that "a very large triangle containing all points
+  in the domain is defined in such a way that there are no open Voronoi regions".
+  ``"least-virtual"`` (above; the default) keeps the sites' own triangulation inside the hull,
+  so scipy's ``Delaunay(sites)`` is its oracle there. ``"large-simplex"`` is that sentence taken
+  literally: the sites are triangulated *together with* the bounding simplex's n + 1 vertices
+  (lifted like sites: no first cost level), which carry no rule, and the real-site weights are
+  renormalised. Its oracle is scipy's ``Delaunay`` of the sites plus those vertices
+  (:func:`rfvjax.testing.scipy_large_simplex_membership`), on the whole cube; the sites' own
+  Delaunay triangulation no longer applies near the hull's boundary, inside it too, because a
+  flat boundary simplex whose circumsphere holds a bounding vertex is replaced. Both rules are
+  continuous partitions of unity that give 1 at a site and 0 at the other sites.
 * Degenerate site sets are normal here (a-priori rules on unit-cube corners are co-spherical), so
   the lifting gets a *symbolic* perturbation: a third cost level ``q(p) = p^T Q p`` with a fixed
   generic ``Q``, consulted only where the lifted costs tie within tolerance. It depends only on a
   site's coordinates, so every query sees one consistent triangulation: memberships stay
   continuous and padded and compacted site sets give identical results, while sites in general
-  position keep exactly their Delaunay triangulation. Dantzig pricing
+  position keep exactly their Delaunay triangulation. **A stated tie-break:** the a-priori
+  Khepera rules (paper Table 3) put four sites on the corners of a square in (G, y1); of its two
+  Delaunay triangulations this perturbation picks the diagonal from (G, y1) = (1, 0) to
+  (0, 1), for both out-of-hull rules, which makes the flag latch y1' = min(1, y1 + G) as the
+  paper's text describes (the other diagonal gives max(G, y1)). The tests pin it
+  (``test_table3_flag_latch_is_the_stated_tie_break``); a solver change must keep it. Dantzig pricing
   switches to Bland's rule after two non-improving pivots to rule out cycling. Duplicate sites
   are solved once and share their weight equally.
 * Only the right-hand side depends on ``x``, so an optimal basis for one query is dual feasible
@@ -53,12 +70,15 @@ under vmap), :mod:`~rfvjax.delaunay.anchors` (cold queries), :mod:`~rfvjax.delau
 from rfvjax.delaunay.anchors import Anchors, build_anchors, solve_from_anchors
 from rfvjax.delaunay.api import membership, membership_info, membership_trajectory
 from rfvjax.delaunay.basis import refactor
-from rfvjax.delaunay.lp import Info, LPState, SiteSet, build
+from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, OUT_OF_HULL, Info, LPState, SiteSet, build, check_out_of_hull
 from rfvjax.delaunay.readout import basic_weights, grouped, weights
 from rfvjax.delaunay.simplex import solve_dual, solve_dual_batch, solve_primal
 from rfvjax.delaunay.tracking import track
 
 __all__ = [
+    "OUT_OF_HULL",
+    "DEFAULT_OUT_OF_HULL",
+    "check_out_of_hull",
     "SiteSet",
     "LPState",
     "Anchors",

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.delaunay.anchors import build_anchors, solve_chunk
-from rfvjax.delaunay.lp import Info, build
+from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, build, check_out_of_hull
 from rfvjax.delaunay.readout import weights
 from rfvjax.delaunay.simplex import solve_primal
 from rfvjax.delaunay.tracking import track
@@ -17,16 +17,17 @@ from rfvjax.ordered import first, twice
 
 __all__ = ["membership", "membership_info", "membership_trajectory"]
 
-def membership_info(sites, active, x, *, chunk: int = 1024):
+def membership_info(sites, active, x, *, chunk: int = 1024, out_of_hull: str = DEFAULT_OUT_OF_HULL):
     """Like :func:`membership`, also returning :class:`Info` (convergence flag, pivot counts)."""
     if not isinstance(chunk, (int, np.integer)) or chunk < 2:
         raise ValueError(f"chunk must be an int >= 2, got {chunk!r}")
+    check_out_of_hull(out_of_hull)
     sites, active, x = _check(sites, active, x)
-    return _membership_info(sites, active, x, chunk)
+    return _membership_info(sites, active, x, chunk, out_of_hull)
 
 
-@functools.partial(jax.jit, static_argnums=3)
-def _membership_info(sites, active, x, chunk):
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _membership_info(sites, active, x, chunk, out_of_hull):
     # Jitted here so that eager callers compile once per shape; inside a caller's jit it inlines.
     n = sites.shape[1]
     batch = x.shape[:-1]
@@ -41,9 +42,9 @@ def _membership_info(sites, active, x, chunk):
         # A batch of one is squeezed away and compiled with other fusions (fused multiply-adds
         # round differently): a lone query is solved as two, so that it gets the bits it gets
         # in any batch.
-        mu, info = first(_membership_info(sites, active, twice(flat), chunk))
+        mu, info = first(_membership_info(sites, active, twice(flat), chunk, out_of_hull))
         return mu.reshape(batch + mu.shape[1:]), Info(info.converged.reshape(batch), info.pivots.reshape(batch))
-    ss = build(sites, active)
+    ss = build(sites, active, out_of_hull)
     anchors = build_anchors(ss, sites, active)
     if Q > chunk:
         pad = (-Q) % chunk
@@ -56,7 +57,7 @@ def _membership_info(sites, active, x, chunk):
     return mu.reshape(batch + (K,)), Info(conv.reshape(batch), piv.reshape(batch))
 
 
-def membership(sites, active, x, *, chunk: int = 1024):
+def membership(sites, active, x, *, chunk: int = 1024, out_of_hull: str = DEFAULT_OUT_OF_HULL):
     """Memberships of queries ``x`` in the rules whose sites are ``sites``.
 
     Args:
@@ -64,15 +65,21 @@ def membership(sites, active, x, *, chunk: int = 1024):
       active: (K,) bool mask; inactive sites get membership exactly 0.
       x: (..., n) queries. Coordinates are clipped to the unit cube first.
       chunk: queries solved together per step of ``lax.map`` for large batches.
+      out_of_hull: how memberships extend beyond the active sites' convex hull, one of
+        ``"least-virtual"`` (the default) and ``"large-simplex"`` (see below).
 
     Returns:
-      (..., K) memberships: non-negative, summing to 1, 1 at a site's own position. Inside the
-      convex hull of the active sites they are the barycentric coordinates in the Delaunay
-      simplex containing the query (ties on co-spherical sites are split as the module
-      docstring says). Outside the hull the query is written with the least possible weight on
-      the bounding simplex's virtual vertices, and the real-site part of that combination is
-      renormalised to sum to 1: a continuous extension that reduces to the hull's own
-      memberships on its boundary.
+      (..., K) memberships: non-negative, summing to 1, 1 at a site's own position.
+      With ``"least-virtual"``, inside the convex hull of the active sites they are the
+      barycentric coordinates in the Delaunay simplex containing the query (ties on
+      co-spherical sites are split as the module docstring says). Outside the hull the query
+      is written with the least possible weight on the bounding simplex's virtual vertices,
+      and the real-site part of that combination is renormalised to sum to 1: a continuous
+      extension that reduces to the hull's own memberships on its boundary.
+      With ``"large-simplex"`` (the paper's "very large triangle"), the sites are triangulated
+      together with the bounding simplex's vertices, which carry no rule, and the real-site
+      weights of the simplex containing the query are renormalised; near the hull's boundary
+      this triangulation differs from the sites' own, inside the hull too.
 
     Example:
       >>> import jax.numpy as jnp
@@ -114,20 +121,21 @@ def _check(sites, active, x):
     return sites, active.astype(bool), x
 
 
-def membership_trajectory(sites, active, xs, *, block: int = 32):
+def membership_trajectory(sites, active, xs, *, block: int = 32, out_of_hull: str = DEFAULT_OUT_OF_HULL):
     """Memberships (T, K) along a trajectory xs (T, n), warm-started step to step.
 
     Gives the same memberships as :func:`membership` on each query, faster on smooth
     trajectories. Returns (mu, Info).
     """
+    check_out_of_hull(out_of_hull)
     sites, active, xs = _check(sites, active, xs)
     if xs.ndim != 2:
         raise ValueError(f"xs must have shape (T, n), got {xs.shape}")
-    return _membership_trajectory(sites, active, xs, block)
+    return _membership_trajectory(sites, active, xs, block, out_of_hull)
 
 
-@functools.partial(jax.jit, static_argnums=3)
-def _membership_trajectory(sites, active, xs, block):
-    ss = build(sites, active)
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _membership_trajectory(sites, active, xs, block, out_of_hull):
+    ss = build(sites, active, out_of_hull)
     mu, _, info = track(ss, solve_primal(ss, xs[0]), xs, block)
     return mu, info

@@ -15,12 +15,28 @@ import numpy as np
 
 from rfvjax.ordered import fsum, vecmat
 
-__all__ = ["SiteSet", "LPState", "Info", "MAX_DUAL_PIVOTS", "tolerances", "build", "rhs"]
+__all__ = ["SiteSet", "LPState", "Info", "MAX_DUAL_PIVOTS", "OUT_OF_HULL", "DEFAULT_OUT_OF_HULL", "check_out_of_hull",
+           "tolerances", "build", "rhs"]
 
 # Bounding simplex {z >= -MARGIN, sum(z + MARGIN) <= n (1 + MARGIN) + MARGIN} around [0, 1]^n.
 # Moderate on purpose: its vertices enter the basis outside the hull and huge coordinates would
 # cost precision in float32.
 _MARGIN = 2.0
+
+
+# How memberships are extended outside the convex hull of the active sites (see rfvjax.delaunay):
+# "least-virtual" minimises the weight on the bounding simplex's virtual vertices first (inside
+# the hull: exactly the sites' own Delaunay triangulation); "large-simplex" is the paper's
+# literal construction, the Delaunay triangulation of the sites together with the bounding
+# simplex's vertices, which carry no rule. Both renormalise the real-site weights.
+OUT_OF_HULL = ("least-virtual", "large-simplex")
+DEFAULT_OUT_OF_HULL = "least-virtual"
+
+
+def check_out_of_hull(rule) -> str:
+    if rule not in OUT_OF_HULL:
+        raise ValueError(f"out_of_hull must be one of {', '.join(map(repr, OUT_OF_HULL))}, got {rule!r}")
+    return rule
 
 
 # Pivot cap of every dual simplex solve (a lane that reaches it reports converged=False).
@@ -80,8 +96,13 @@ def _virtual_vertices(n: int, dtype) -> jax.Array:
     return jnp.asarray(np.vstack([v0, v0 + side * np.eye(n)]), dtype)
 
 
-def build(sites: jax.Array, active: jax.Array) -> SiteSet:
-    """Prepares a site set (K, n) with mask (K,) for :func:`solve_primal` / :func:`solve_dual`."""
+def build(sites: jax.Array, active: jax.Array, out_of_hull: str = DEFAULT_OUT_OF_HULL) -> SiteSet:
+    """Prepares a site set (K, n) with mask (K,) for :func:`solve_primal` / :func:`solve_dual`.
+
+    ``out_of_hull`` (one of :data:`OUT_OF_HULL`, a Python string) only sets the costs: every
+    solver and readout is the same for both rules.
+    """
+    check_out_of_hull(out_of_hull)
     K, n = sites.shape
     dtype = sites.dtype
     active = active.astype(bool)
@@ -96,14 +117,21 @@ def build(sites: jax.Array, active: jax.Array) -> SiteSet:
     # moves a triangulation of sites in general position.
     u = sites - 0.5
     Q = jnp.asarray(_perturbation_matrix(n), dtype)
-    zeros = jnp.zeros((n + 1,), dtype)
-    C = jnp.stack(
-        [
-            jnp.concatenate([jnp.zeros((K,), dtype), jnp.ones((n + 1,), dtype)]),
-            jnp.concatenate([fsum(u * u, 1), zeros]),
-            jnp.concatenate([fsum(vecmat(u, Q) * u, 1), zeros]),
-        ]
-    )
+    if out_of_hull == "least-virtual":
+        zeros = jnp.zeros((n + 1,), dtype)
+        C = jnp.stack(
+            [
+                jnp.concatenate([jnp.zeros((K,), dtype), jnp.ones((n + 1,), dtype)]),
+                jnp.concatenate([fsum(u * u, 1), zeros]),
+                jnp.concatenate([fsum(vecmat(u, Q) * u, 1), zeros]),
+            ]
+        )
+    else:
+        # Virtual vertices lifted like sites: one Delaunay triangulation of all N points, whose
+        # simplices near the hull's boundary may use a virtual vertex even inside the hull. The
+        # first level is then empty (all zero) and the tie-break covers the vertices too.
+        pu = pts - 0.5
+        C = jnp.stack([jnp.zeros((K + n + 1,), dtype), fsum(pu * pu, 1), fsum(vecmat(pu, Q) * pu, 1)])
     same = jnp.all(sites[:, None, :] == sites[None, :, :], axis=-1) & active[:, None] & active[None, :]
     rep = jnp.argmax(same, axis=1).astype(jnp.int32)  # first identical active site
     count = jnp.sum(same, axis=1)

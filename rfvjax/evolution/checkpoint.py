@@ -68,11 +68,12 @@ def save(path, carry, generation: int, history: dict | None = None, meta: dict |
         raise
 
 
-def load(path, template, expect: dict | None = None):
+def load(path, template, expect: dict | None = None, missing: dict | None = None):
     """Reads a checkpoint written for a carry shaped like ``template``.
 
     ``expect``: settings the file's ``meta`` must hold with the same values (a missing one
-    counts as different), checked before the arrays so that the message names them.
+    counts as different, unless ``missing`` gives the value it stands for: settings added
+    after a file was written), checked before the arrays so that the message names them.
 
     Returns (carry, generation, history, meta).
     """
@@ -96,6 +97,8 @@ def load(path, template, expect: dict | None = None):
         raise CheckpointError(f"{path}: checkpoint version {header.get('version')!r}, this rfvjax reads version "
                               f"{VERSION} only")
     meta = header.get("meta", {})
+    if isinstance(meta, dict):
+        meta = {**(missing or {}), **meta}
     diff = [k for k, v in (expect or {}).items() if not isinstance(meta, dict) or k not in meta or meta[k] != v]
     if diff:
         saved = ", ".join(f"{k}={meta.get(k) if isinstance(meta, dict) else None!r}" for k in diff)

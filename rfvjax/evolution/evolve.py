@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rfvjax import delaunay
 from rfvjax.controller import Controller
 from rfvjax.evolution import checkpoint as ckpt
 from rfvjax.evolution.finetune import FinetuneConfig, finetune
@@ -189,10 +190,14 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         carry = (states, bparams, jax.random.split(k_run, runs))
     done, history = 0, {}
     ft_meta = None if finetune is None else dataclasses.asdict(finetune)
-    meta = {"generations": generations, "runs": runs, "chunk": chunk, "pop_size": config.pop_size, "finetune": ft_meta}
+    meta = {"generations": generations, "runs": runs, "chunk": chunk, "pop_size": config.pop_size, "finetune": ft_meta,
+            "out_of_hull": config.spec.out_of_hull}
     if checkpoint is not None and resume and Path(checkpoint).exists():
-        expect = {"chunk": chunk, "runs": runs, "finetune": ft_meta, "pop_size": config.pop_size}
-        carry, done, history, _ = ckpt.load(checkpoint, carry, expect=expect)
+        expect = {"chunk": chunk, "runs": runs, "finetune": ft_meta, "pop_size": config.pop_size,
+                  "out_of_hull": config.spec.out_of_hull}
+        # Checkpoints written before the out-of-hull option existed used the one rule there was.
+        carry, done, history, _ = ckpt.load(checkpoint, carry, expect=expect,
+                                            missing={"out_of_hull": delaunay.DEFAULT_OUT_OF_HULL})
         history = {k: list(np.moveaxis(v, -1, 0)) for k, v in history.items()}
     devices = _devices(runs, shard)
     carry = shard_runs(carry, devices)

@@ -114,13 +114,13 @@ def mutate(key, ind: Controller, params: OperatorParams, spec: ControllerSpec) -
     return ind._replace(sites=sites, coeffs=coeffs)
 
 
-def local_linear_model(ind: Controller, z: jax.Array) -> jax.Array:
+def local_linear_model(ind: Controller, z: jax.Array, out_of_hull: str = delaunay.DEFAULT_OUT_OF_HULL) -> jax.Array:
     """Coefficients (m+r, n+1) of the controller's tangent linear model at normalised input z.
 
     Memberships are piecewise linear, so O(I) is piecewise quadratic; its tangent at z,
     ``O(z) + J (I - z)``, is written as ``a0 + a . I``.
     """
-    ss = delaunay.build(ind.sites, ind.active)
+    ss = delaunay.build(ind.sites, ind.active, out_of_hull)
     st = jax.lax.stop_gradient(delaunay.solve_primal(ss, z))
 
     def out(I):
@@ -140,7 +140,7 @@ def add_site(key, ind: Controller, spec: ControllerSpec) -> Controller:
     z = jax.random.uniform(key, (spec.n_rule_inputs,), ind.sites.dtype)
     room = ~jnp.all(ind.active)
     slot = jnp.argmin(ind.active)  # first inactive slot
-    coeff = local_linear_model(ind, z)
+    coeff = local_linear_model(ind, z, spec.out_of_hull)
     hit = (jnp.arange(spec.capacity) == slot) & room
     return ind._replace(
         sites=jnp.where(hit[:, None], z, ind.sites),
