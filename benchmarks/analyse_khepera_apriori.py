@@ -1,9 +1,12 @@
 """Why the a-priori condition lags: how much membership weight the frozen rules carry on the path.
 
 For the paper's Table 3 rules alone and for the best controllers of an ``rfvjax khepera``
-results folder, runs the four training scenarios for 500 steps and prints, per scenario, how
-long the robot lasts, the turns it takes, the mean share of the membership weight on frozen
-(a-priori) rules along its path, and its mean forward speed.
+results folder (``best_plain.json``, ``best_apriori.json``, those it has), runs the four
+training scenarios for 500 steps and prints, per scenario, how long the robot lasts, the turns
+it takes, the share of the membership weight on frozen (a-priori) rules along its path and its
+mean forward speed; then, per controller, the firing table of its rules over the four paths
+together (:func:`rfvjax.describe.firing_table`). Paths end at the first bump, as the fitness does.
+``rfvjax rules FILE --trajectory SCENARIO`` gives the same statistics for one scenario.
 
     python -m benchmarks.analyse_khepera_apriori results/khepera
 """
@@ -11,44 +14,69 @@ long the robot lasts, the turns it takes, the mean share of the membership weigh
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfvjax import delaunay, rules
-from rfvjax.controller import Controller
+from rfvjax import describe, rules, xla
+from rfvjax.controller import Controller, normalize_inputs
 from rfvjax.tasks.khepera import apriori_path, scenario, sim
+
+STEPS = 500
+
+
+def _paths(spec, tr, i, E):
+    """Controller ``i``'s normalised inputs on each scenario up to its first bump: [(T_e, 6), ...].
+
+    Step t's query is I = x(t) : h(t - 1), the internal unit fed back (0 before the first step),
+    exactly what the controller saw.
+    """
+    norm = jax.vmap(lambda x, h: normalize_inputs(spec, x, h))
+    out = []
+    for e in range(E):
+        T = max(int(tr["alive"][i, e].sum()), 1)  # alive[t]: no bump before step t
+        h_prev = np.concatenate([np.zeros((1, 1), tr["h"].dtype), tr["h"][i, e, :T - 1]])
+        out.append(np.asarray(norm(jnp.asarray(tr["inputs"][i, e, :T]), jnp.asarray(h_prev))))
+    return out
 
 
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1:
         raise SystemExit(__doc__)
-    out = argv[0]
+    out = Path(argv[0])
+    # MJX batch-invariant, as in the commands: each robot gets the experiment's bits (no backend yet).
+    xla.configure()
     spec = sim.make_spec(capacity=32)
     scs = scenario.family(scenario.TRAIN)
     world = sim.make_world(scs)
-    ctrls = {"Table 3 alone": rules.load(apriori_path(), spec=spec)[1]}
+    files = {"Table 3 alone": apriori_path()}
     for c in ("plain", "apriori"):
-        ctrls[f"best {c}"] = rules.load(f"{out}/best_{c}.json", spec=spec)[1]
+        if (out / f"best_{c}.json").exists():
+            files[f"best {c}"] = out / f"best_{c}.json"
+    if len(files) == 1:
+        print(f"note: no best_plain.json or best_apriori.json in {out}; only the Table 3 rules", file=sys.stderr)
+    ctrls = {name: rules.load(f, spec=spec)[1] for name, f in files.items()}
     pop = Controller(*(jnp.stack([jnp.asarray(getattr(c, f)) for c in ctrls.values()]) for f in Controller._fields))
-    ev = sim.evaluate_jit(world, spec, pop, sim.TaskConfig(steps=500), record=True)
+    ev = sim.evaluate_jit(world, spec, pop, sim.TaskConfig(steps=STEPS), record=True)
     tr = jax.tree.map(np.asarray, ev.trajectory)
-    mem = jax.jit(jax.vmap(delaunay.membership, in_axes=(None, None, 0)))
     for i, (name, c) in enumerate(ctrls.items()):
-        frozen = np.asarray(c.frozen) & np.asarray(c.active)
-        print(f"{name}: {int(np.asarray(c.active).sum())} rules ({int(frozen.sum())} frozen), "
+        paths = _paths(spec, tr, i, len(scs))
+        # One membership batch for the four paths together (one compilation per controller),
+        # split back by scenario for the per-scenario lines.
+        st = describe.firing(spec, c, np.concatenate(paths))
+        ends = np.cumsum([len(p) for p in paths])[:-1]
+        print(f"{name} ({files[name]}): {int(np.asarray(c.active).sum())} rules ({int(st['frozen'].sum())} frozen), "
               f"fitness {float(ev.fitness[i]):.4f}")
-        for e, sc in enumerate(scs):
-            T = int(tr["alive"][i, e].sum())
-            h_prev = np.concatenate([np.zeros((1, 1)), tr["h"][i, e, :T - 1]])  # the unit fed back
-            x = np.clip(np.concatenate([tr["inputs"][i, e, :T], h_prev], 1), 0, 1).astype(np.float32)
-            mu = np.asarray(mem(jnp.asarray(c.sites), jnp.asarray(c.active), jnp.asarray(x)))
+        for e, (sc, mu) in enumerate(zip(scs, np.split(st["membership"], ends))):
+            T = len(mu)
             v = np.clip(tr["motors"][i, e, :T].mean(1), 0, 1).mean()
             print(f"  {sc.name}: {T} steps before a bump or the end, turns "
                   f"{scenario.turns_taken(sc, tr['pose'][i, e, :T, :2])} (want {list(sc.turns)}), frozen weight "
-                  f"{mu[:, frozen].sum(1).mean():.2f}, mean v {v:.2f}")
+                  f"{mu[:, st['frozen']].sum(1).mean():.2f}, mean v {v:.2f}")
+        print(describe.firing_table(st) + " (the four paths together)\n")
 
 
 if __name__ == "__main__":
