@@ -1,4 +1,8 @@
-"""The paper's eight scenarios (section 5.2): one H-tree maze, three lamps on or off.
+"""The H-tree arena (a harder variant of the paper's task, section 5.2): one H-tree maze, three
+lamps on or off. The default arena of the experiment is :mod:`.paper_arena`; ``family(arena=...)``
+selects either. The H-tree is harder than the paper's task: 12 cm corridors (side sensors read
+0.13 on the centre line), the target at the end of a dead end, 8 mm steps (its upper bound is
+0.83 and a robot cannot keep earning at the target).
 
 The family (:func:`family`): one H-tree maze of 12 cm corridors (a complete binary tree of
 T-junctions, depth 3) shared by all eight scenarios. Scenario ``"LRL"`` has its three lamps on,
@@ -19,9 +23,9 @@ import json
 
 import numpy as np
 
-from rfvjax.tasks.khepera.scenario import FORMAT, VERSION, Scenario, from_dict
+from rfvjax.tasks.khepera.scenario import FORMAT, Scenario, from_dict
 
-__all__ = ["CELL", "TRAIN", "HELD_OUT", "family"]
+__all__ = ["CELL", "TRAIN", "HELD_OUT", "ARENAS", "family"]
 
 CELL = 0.12  # corridor width of the generated family, metres (a Khepera is 55 mm wide)
 
@@ -39,11 +43,11 @@ def _rot(v, left: bool):
     return (-v[1], v[0]) if left else (v[1], -v[0])
 
 
-def _tree_cells():
-    """Open cells and (junction, heading-in) of the full H-tree, in cell units; J1 at (0, 0)."""
-    cells = {(0, -k) for k in range(_STEM + 1)}
+def _tree_cells(stem=_STEM, levels=_LEVELS):
+    """Open cells of the full H-tree (a stem, then each level's branches), in cell units; J1 at (0, 0)."""
+    cells = {(0, -k) for k in range(stem + 1)}
     frontier = [((0, 0), (0, 1))]
-    for L in _LEVELS:
+    for L in levels:
         nxt = []
         for (jx, jy), h in frontier:
             for left in (True, False):
@@ -113,7 +117,7 @@ def _family_dicts() -> dict:
             j = j + h * seg[level + 1] * CELL
         target = [round(float(v), 6) for v in j]
         out[name] = {
-            "format": FORMAT, "version": VERSION, "name": name,
+            "format": FORMAT, "version": 1, "name": name,
             "description": (f"H-tree maze, lamps {'/'.join('on' if s else 'off' for s in signals)}: turns "
                             f"{', '.join('left' if s else 'right' for s in signals)}."),
             "bounds": [round(b, 6) for b in bounds], "wall_thickness": th, "walls": ext,
@@ -124,8 +128,21 @@ def _family_dicts() -> dict:
     return out
 
 
-def family(names=None) -> list[Scenario]:
-    """The eight H-tree scenarios (or those named, e.g. :data:`TRAIN`), validated like files."""
+ARENAS = ("paper", "htree")  # the first is the default of the experiment
+
+
+def family(names=None, arena: str = "htree") -> list[Scenario]:
+    """The eight scenarios of an arena (or those named, e.g. :data:`TRAIN`), validated like files.
+
+    ``arena="htree"`` (this module, the default here for compatibility) or ``"paper"``
+    (:mod:`.paper_arena`, the default of :func:`rfvjax.experiments.khepera.run`).
+    """
+    if arena == "paper":
+        from rfvjax.tasks.khepera import paper_arena
+
+        return paper_arena.family(names)
+    if arena != "htree":
+        raise ValueError(f"unknown arena {arena!r}; expected one of {', '.join(ARENAS)}")
     ds = _family_dicts()
     names = tuple(ds) if names is None else tuple(names)
     unknown = [n for n in names if n not in ds]

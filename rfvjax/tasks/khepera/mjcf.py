@@ -73,7 +73,7 @@ def xml(sc: Scenario, timestep: float = CONTROL_PERIOD, iterations: int = 3, ls_
         c, s = math.cos(math.radians(a)), math.sin(math.radians(a))
         sensors.append(f'      <site name="S{i}" pos="{_f(x / 1000)} {_f(y / 1000)} 0" '
                        f'zaxis="{c:.9f} {s:.9f} 0" size="0.002"/>')
-        ranges.append(f'    <rangefinder name="S{i}" site="S{i}" cutoff="{_f(robot.IR_RANGE)}"/>')
+        ranges.append(f'    <rangefinder name="S{i}" site="S{i}" cutoff="{_f(sc.robot.ir_range)}"/>')
     sensor = f"  <sensor>\n{chr(10).join(ranges)}\n  </sensor>" if rangefinders else ""
     half = robot.WHEEL_BASE / 2
     kv = MASS / (2 * timestep)  # deadbeat gains, see the module docstring

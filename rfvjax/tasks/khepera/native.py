@@ -5,7 +5,8 @@ baseline of ``benchmarks/bench_khepera.py``.
 pool) on the MJCF of :mod:`.mjcf`, with MuJoCo's own ``rangefinder`` sensors for proximity.
 Light, the fitness terms and the loop's timing follow :mod:`.sim` exactly (NumPy, float64):
 readings are those ``mj_step`` computed at the start of the last step, a bump is any contact
-(C creates contacts only for penetrating geoms, margin 0), and fitness stops at the first bump.
+(C creates contacts only for penetrating geoms, margin 0), fitness stops at the first bump, and
+with a ``target_radius`` arrival ends the trial as in :mod:`.sim` (robot parked, 1 per step left).
 """
 
 from __future__ import annotations
@@ -48,7 +49,11 @@ class NativeRobots:
         self._centre, self._sensors = name("centre"), [name(f"S{i}") for i in range(8)]
         self._boxes = robot.wall_boxes(first.walls, first.wall_thickness)
         self._lamps, self._on = stack_lamps(self.scenarios)
-        self._dmax = np.array([sc.max_distance for sc in self.scenarios])
+        self._dmax = np.array([sc.normaliser_distance for sc in self.scenarios])
+        if any(sc.robot != first.robot or sc.target_radius != first.target_radius for sc in self.scenarios):
+            raise ValueError("all scenarios of a NativeRobots batch must share robot settings and target_radius")
+        self.params, self._radius = first.robot, first.target_radius
+        self._target = np.stack([sc.target for sc in self.scenarios])
         # Robots grouped by scenario object, so that each distance field is sampled once a step.
         ids = {}
         for i, sc in enumerate(self.scenarios):
@@ -64,10 +69,11 @@ class NativeRobots:
         self.t = 0
         self.acc = np.zeros(len(self.scenarios))
         self.alive = self._ncon == 0
+        self.arrived = np.zeros(len(self.scenarios), bool)
         return self._read()
 
     def _read(self) -> np.ndarray:
-        self.prox = robot.proximity(np.asarray(self._sens, np.float64))
+        self.prox = robot.proximity(np.asarray(self._sens, np.float64), np, self.params)
         xy = self._site_xpos[:, self._sensors, :2]
         axis = self._site_xmat[:, self._sensors].reshape(-1, 8, 3, 3)[..., :2, 2]
         centre = self._site_xpos[:, self._centre, None, :2]
@@ -86,11 +92,17 @@ class NativeRobots:
             d[rows] = geodesic(sc, xy[rows])
         d = np.clip(d / self._dmax, 0.0, 1.0)
         v = np.clip(motors.mean(axis=1), 0.0, 1.0)
-        self.acc += np.where(self.alive, v * (1 - self.prox.max(axis=1)) * (1 - d), 0.0)
-        self._ctrl[:, :2] = motors * robot.MAX_SPEED
+        term = v * (1 - self.prox.max(axis=1)) * (1 - d)
+        if self._radius > 0:
+            near = np.sum((xy - self._target) ** 2, axis=1) <= self._radius ** 2
+            self.arrived |= self.alive & near
+            term = np.where(self.arrived, 1.0, term)
+            motors = np.where(self.arrived[:, None], 0.0, motors)
+        self.acc += np.where(self.alive, term, 0.0)
+        self._ctrl[:, :2] = motors * self.params.max_speed
         self._ctrl[:, 2] = 0.0
         self.batch.step()
-        self.alive &= self._ncon == 0
+        self.alive &= (self._ncon == 0) | self.arrived
         self.t += 1
         return self._read()
 

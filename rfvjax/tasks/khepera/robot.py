@@ -26,19 +26,30 @@ The model here, every reading normalised to [0, 1]:
 * **Motors**: the two controller outputs, clipped to [-1, 1], are the wheel speeds as a fraction
   of full speed (1 = 10 units forward).
 
+Per-arena settings (:class:`Params`): the full speed and the proximity curve belong to an arena's
+scenarios (scenario files of version 2 carry them), not to this module. :data:`HTREE` is the model
+above (the module constants, used by the H-tree family and by every version-1 scenario file);
+:data:`KHEPERA` is the model of the paper arena (:mod:`.paper_arena` gives the sources):
+
+* full speed 0.144 m/s (Evorobot's Khepera, 14.4 mm per 0.1 s step);
+* the real sensor's steep curve ``p(r) = 1`` up to ``ir_full`` = 2 cm, a half cosine down to 0
+  at ``ir_range`` = 4 cm, 0 beyond (0.85 at 2.5 cm, 0.5 at 3 cm, 0.15 at 3.5 cm).
+
 Functions take an array module ``xp`` (NumPy or jax.numpy) so that the JAX simulation and the
 native-MuJoCo reference share one definition.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 
 from rfvjax.ordered import fmean, fsum
 
-__all__ = ["wall_boxes", "cast", "RADIUS", "WHEEL_BASE", "MAX_SPEED", "IR_RANGE", "LIGHT_RANGE", "LIGHT_HALF_ANGLE",
+__all__ = ["Params", "HTREE", "KHEPERA", "IR_CURVES", "wall_boxes", "cast", "RADIUS", "WHEEL_BASE", "MAX_SPEED",
+           "IR_RANGE", "LIGHT_RANGE", "LIGHT_HALF_ANGLE",
            "SENSORS", "SENSOR_POS", "SENSOR_DIR", "proximity", "light", "inputs", "INPUT_NAMES"]
 
 RADIUS = 0.0275  # body radius, m
@@ -54,13 +65,46 @@ SENSORS = ((9.5, 23.0, 90.0), (18.0, 17.5, 45.0), (24.5, 5.5, 0.0), (24.5, -5.5,
 SENSOR_POS = np.array([(x / 1000, y / 1000) for x, y, _ in SENSORS])  # (8, 2) m
 SENSOR_DIR = np.radians([a for _, _, a in SENSORS])  # (8,) rad
 INPUT_NAMES = ("L", "C", "R", "B", "G")
+IR_CURVES = ("quadratic", "khepera")
 
 
-def proximity(reading, xp=np):
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """The robot settings that differ between arenas (hashable: the simulation compiles them in).
+
+    Attributes:
+      max_speed: full wheel speed, m/s (motor command 1).
+      ir_curve: ``"quadratic"``: ``(1 - r / ir_range)^2``; ``"khepera"``: 1 up to ``ir_full``,
+        a half cosine down to 0 at ``ir_range`` (see the module docstring).
+      ir_range: distance at which proximity reaches 0 (the rangefinders' cutoff), m.
+      ir_full: ``"khepera"`` only: distance up to which proximity reads 1, m.
+    """
+
+    max_speed: float = MAX_SPEED
+    ir_curve: str = "quadratic"
+    ir_range: float = IR_RANGE
+    ir_full: float = 0.0
+
+    def __post_init__(self):
+        if self.ir_curve not in IR_CURVES:
+            raise ValueError(f"ir_curve: expected one of {', '.join(IR_CURVES)}, got {self.ir_curve!r}")
+        if not (self.max_speed > 0 and self.ir_range > 0 and 0 <= self.ir_full < self.ir_range):
+            raise ValueError("robot settings need max_speed > 0, ir_range > 0 and 0 <= ir_full < ir_range")
+
+
+HTREE = Params()  # the module constants: the H-tree family and every version-1 scenario
+KHEPERA = Params(max_speed=0.144, ir_curve="khepera", ir_range=0.04, ir_full=0.02)  # the paper arena
+
+
+def proximity(reading, xp=np, params: Params = HTREE):
     """Normalised proximity from distances along the sensor axes (m; a miss is ``inf`` or, as a
-    MuJoCo rangefinder reports it, negative): (8,) -> (8,)."""
-    r = xp.where(reading < 0, IR_RANGE, xp.minimum(reading, IR_RANGE))
-    return (1.0 - r / IR_RANGE) ** 2
+    MuJoCo rangefinder reports it, negative): (8,) -> (8,), with ``params``' curve."""
+    R = params.ir_range
+    r = xp.where(reading < 0, R, xp.minimum(reading, R))
+    if params.ir_curve == "quadratic":
+        return (1.0 - r / R) ** 2
+    x = xp.clip((r - params.ir_full) / (R - params.ir_full), 0.0, 1.0)
+    return 0.5 * (1.0 + xp.cos(math.pi * x))
 
 
 def light(sensor_xy, sensor_dir, lamps, lamp_on, visible, xp=np):

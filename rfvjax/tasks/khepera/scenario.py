@@ -17,7 +17,24 @@ target point and the intersections where the robot must turn. It is plain JSON (
       "intersections": [{"pos": [x, y], "turn": "left"}, ...]   # "left" or "right", in path order
     }
 
-Every key is required except ``name`` and ``description``; any other key is an error. Loading
+Every key is required except ``name`` and ``description``; any other key is an error.
+
+**Version 2** (the paper arena, :mod:`.paper_arena`) has every key of version 1 and three more,
+all required::
+
+      "robot": {"max_speed": 0.144, "ir_curve": "khepera", "ir_range": 0.04, "ir_full": 0.02},
+      "target_radius": 0.1,                   # metres; 0 = the trial never ends on arrival
+      "normaliser": "max_geodesic"            # or "diagonal": the divisor of d(t)
+
+``robot`` holds the per-arena robot settings (:class:`rfvjax.tasks.khepera.robot.Params`: full
+speed in m/s, proximity curve ``"quadratic"`` or ``"khepera"``, its reach and, for
+``"khepera"``, the distance up to which it reads 1). With ``target_radius`` > 0 a robot whose
+centre comes within that distance of the target has *arrived*: the trial ends and each step
+left is credited at the per-step maximum 1 (:mod:`.sim`). ``normaliser`` divides the geodesic
+distance in ``d(t)``: ``"max_geodesic"``, the largest geodesic distance to the target in the
+arena (version 1's rule), or ``"diagonal"``, the diagonal of ``bounds``. A version-1 file means
+``robot`` = :data:`robot.HTREE <rfvjax.tasks.khepera.robot.HTREE>`, ``target_radius`` 0 and
+``"max_geodesic"``, and :func:`to_dict` writes such a scenario as version 1. Loading
 also checks the geometry: the robot must start clear of every wall, the target and lamps must
 be inside the bounds and off the walls, and the target must be reachable from the start. The
 geodesic distance to the target (for the fitness's ``d(t)``) is computed on load, on a 1 cm raster
@@ -44,6 +61,7 @@ from typing import Any
 import numpy as np
 
 from rfvjax.jsonio import DataFileError, array, atomic_write, number, object_, read_json
+from rfvjax.tasks.khepera import robot as _robot
 from rfvjax.tasks.khepera.geometry import RASTER, geodesic, geodesic_field, segment_distance
 
 # Names defined beside this module, still served from here (see the module docstring). They are
@@ -52,14 +70,19 @@ from rfvjax.tasks.khepera.geometry import RASTER, geodesic, geodesic_field, segm
 _ELSEWHERE = {"family": "maze", "TRAIN": "maze", "HELD_OUT": "maze", "CELL": "maze",
               "passages": "turns", "turns_taken": "turns"}
 
-__all__ = ["FORMAT", "VERSION", "ScenarioError", "Scenario", "from_dict", "to_dict", "load", "save",
+__all__ = ["FORMAT", "VERSION", "VERSIONS", "NORMALISERS", "ScenarioError", "Scenario", "from_dict", "to_dict", "load",
+           "save",
            "ROBOT_RADIUS", "stack_lamps", "geodesic", "RASTER", *_ELSEWHERE]
 
 FORMAT = "rfvjax-khepera-scenario"
-VERSION = 1
+VERSION = 2  # the newest; version 1 files still load (VERSIONS)
+VERSIONS = (1, 2)
+NORMALISERS = ("max_geodesic", "diagonal")
 ROBOT_RADIUS = 0.0275  # the Khepera I's body, metres
 
 _TOP = ("format", "version", "bounds", "wall_thickness", "walls", "lamps", "start", "target", "intersections")
+_TOP2 = _TOP + ("robot", "target_radius", "normaliser")
+_ROBOT_KEYS = ("max_speed", "ir_curve", "ir_range", "ir_full")
 
 
 class ScenarioError(DataFileError):
@@ -81,6 +104,15 @@ class Scenario:
     target: np.ndarray  # (2,)
     intersections: np.ndarray  # (J, 2)
     turns: tuple  # (J,) "left" / "right"
+    robot: _robot.Params = _robot.HTREE  # per-arena robot settings (version 2)
+    target_radius: float = 0.0  # > 0: the trial ends on arrival within this distance (version 2)
+    normaliser: str = "max_geodesic"  # the divisor of d(t), see normaliser_distance (version 2)
+
+    @property
+    def version(self) -> int:
+        """The file version this scenario needs: 1 when it has version 1's settings."""
+        v1 = self.robot == _robot.HTREE and self.target_radius == 0.0 and self.normaliser == "max_geodesic"
+        return 1 if v1 else 2
 
     @functools.cached_property
     def _geo(self):
@@ -99,6 +131,15 @@ class Scenario:
         return self._geo[2]
 
     @property
+    def normaliser_distance(self) -> float:
+        """The divisor of the fitness's ``d(t)``, metres: :attr:`max_distance` (``"max_geodesic"``)
+        or the diagonal of the bounds (``"diagonal"``); d is clipped to [0, 1] after dividing."""
+        if self.normaliser == "diagonal":
+            lo_x, lo_y, hi_x, hi_y = self.bounds
+            return float(math.hypot(hi_x - lo_x, hi_y - lo_y))
+        return self.max_distance
+
+    @property
     def path_length(self) -> float:
         """Geodesic distance from the start to the target, metres."""
         return float(geodesic(self, self.start[None, :2])[0])
@@ -113,11 +154,32 @@ def _point(v, where):
 
 
 def _parse(d: Any) -> Scenario:
-    object_(d, "scenario", _TOP, ("name", "description"))
+    object_(d, "scenario", ("format", "version"), _TOP2[2:] + ("name", "description"))
+    if d["version"] not in VERSIONS or isinstance(d["version"], bool):
+        raise ScenarioError(f"version: expected one of {', '.join(map(str, VERSIONS))}, got {d['version']!r}")
+    version = d["version"]
+    object_(d, "scenario", _TOP if version == 1 else _TOP2, ("name", "description"))
     if d["format"] != FORMAT:
         raise ScenarioError(f"format: expected {FORMAT!r}, got {d['format']!r}")
-    if d["version"] != VERSION or isinstance(d["version"], bool):
-        raise ScenarioError(f"version: expected {VERSION}, got {d['version']!r}")
+    extra = {}
+    if version == 2:
+        r = d["robot"]
+        object_(r, "robot", _ROBOT_KEYS)
+        if r["ir_curve"] not in _robot.IR_CURVES:
+            raise ScenarioError(f"robot.ir_curve: expected one of {', '.join(_robot.IR_CURVES)}, "
+                                f"got {r['ir_curve']!r}")
+        try:
+            params = _robot.Params(max_speed=number(r["max_speed"], "robot.max_speed"), ir_curve=r["ir_curve"],
+                                   ir_range=number(r["ir_range"], "robot.ir_range"),
+                                   ir_full=number(r["ir_full"], "robot.ir_full"))
+        except ValueError as e:
+            raise ScenarioError(f"robot: {e}") from None
+        radius = number(d["target_radius"], "target_radius")
+        if radius < 0:
+            raise ScenarioError(f"target_radius: must be >= 0, got {radius}")
+        if d["normaliser"] not in NORMALISERS:
+            raise ScenarioError(f"normaliser: expected one of {', '.join(NORMALISERS)}, got {d['normaliser']!r}")
+        extra = {"robot": params, "target_radius": radius, "normaliser": d["normaliser"]}
     for k in ("name", "description"):
         if k in d and not isinstance(d[k], str):
             raise ScenarioError(f"{k}: expected a string")
@@ -174,7 +236,8 @@ def _parse(d: Any) -> Scenario:
         inside(p, f"intersections[{i}].pos")
     sc = Scenario(name=d.get("name", ""), description=d.get("description", ""), bounds=(lo_x, lo_y, hi_x, hi_y),
                   wall_thickness=th, walls=W, lamps=np.array(lamps).reshape(-1, 2), lamp_on=np.array(on, bool),
-                  start=start, target=target, intersections=np.array(inter).reshape(-1, 2), turns=tuple(turns))
+                  start=start, target=target, intersections=np.array(inter).reshape(-1, 2), turns=tuple(turns),
+                  **extra)
     if not sc._geo[3]:
         raise ScenarioError("target: not reachable from the start without crossing a wall")
     return sc
@@ -191,8 +254,18 @@ def from_dict(d: Any) -> Scenario:
 
 
 def to_dict(sc: Scenario) -> dict:
+    """The scenario as a file dict: version 1 when its settings are version 1's, else version 2."""
     r = lambda a: [float(v) for v in np.asarray(a).ravel()]  # noqa: E731
-    return {"format": FORMAT, "version": VERSION, "name": sc.name, "description": sc.description,
+    d = _to_dict1(sc, r)
+    if sc.version == 2:
+        d["version"] = 2
+        d["robot"] = {k: getattr(sc.robot, k) for k in _ROBOT_KEYS}
+        d["target_radius"], d["normaliser"] = float(sc.target_radius), sc.normaliser
+    return d
+
+
+def _to_dict1(sc: Scenario, r) -> dict:
+    return {"format": FORMAT, "version": 1, "name": sc.name, "description": sc.description,
             "bounds": list(sc.bounds), "wall_thickness": sc.wall_thickness, "walls": [r(w) for w in sc.walls],
             "lamps": [{"pos": r(p), "on": bool(o)} for p, o in zip(sc.lamps, sc.lamp_on)],
             "start": {"pos": r(sc.start[:2]), "heading": math.degrees(float(sc.start[2]))}, "target": r(sc.target),

@@ -14,8 +14,19 @@ with these normalisations:
   and a wrong turn leads away from the target. (Dividing by the start's distance instead would
   make ``d(0) = 1`` and cap any controller near 0.6; the paper's best of 0.87 implies a
   normaliser well above the start's distance.)
+  Version-2 scenarios may divide by the arena's diagonal instead
+  (:attr:`Scenario.normaliser_distance <rfvjax.tasks.khepera.scenario.Scenario.normaliser_distance>`).
 * Accumulation stops after the first bump (the robot's sphere penetrates a wall: an MJX
   contact with ``dist < 0``) or after ``s`` steps.
+* **Arrival** (scenarios with ``target_radius`` > 0, the paper arena): the first step at which
+  the robot, not bumped, has its centre within ``target_radius`` of the target ends the trial.
+  That step and every one left are credited at the per-step maximum 1 (v = 1, a = 0, d = 0), the
+  robot is parked (motors 0) and later contacts no longer count as bumps. Scenarios without a
+  radius (the H-tree) run exactly as before.
+
+Robot settings (full speed, proximity curve) are per arena (:class:`rfvjax.tasks.khepera.robot.Params`),
+carried by the scenarios into the world as a static part (:class:`Settings`): the compiled
+program bakes them in as constants, as it did the module constants.
 
 Timing: a control step is one MuJoCo step of 0.1 s (:mod:`.mjcf`). Sensors are read where
 ``mj_step`` computes them, at the start of a physics step, so the controller acts on readings
@@ -37,12 +48,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
-from rfvjax.ordered import first, fmean, twice
+from rfvjax.ordered import first, fmean, fsum, twice
 from rfvjax.tasks.khepera import mjcf, robot
 from rfvjax.tasks.khepera.geometry import bilinear
 from rfvjax.tasks.khepera.scenario import stack_lamps
 
-__all__ = ["TaskConfig", "World", "Env", "make_world", "make_spec", "contact_distances", "evaluate",
+__all__ = ["TaskConfig", "Settings", "World", "Env", "make_world", "make_spec", "contact_distances", "evaluate",
            "fitness_fn", "run_policy", "Evaluation", "evaluate_jit", "run_policy_jit", "fitness_bound"]
 
 
@@ -71,6 +82,16 @@ class TaskConfig:
         return self.sensor_noise > 0 or self.motor_noise > 0
 
 
+@jax.tree_util.register_static
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """The static part of a :class:`World`, shared by its scenarios: robot settings and whether
+    arrival ends a trial. A pytree without leaves: jit compiles it in as constants."""
+
+    robot: robot.Params = robot.HTREE
+    arrival: bool = False
+
+
 class World(NamedTuple):
     """The MJX model of the shared arena and the per-scenario data (leading axis E)."""
 
@@ -86,6 +107,9 @@ class World(NamedTuple):
     inv_max_distance: jax.Array
     site_ids: jax.Array  # (9,) int32: the robot's centre site, then sensor sites S0..S7
     boxes: tuple  # robot.wall_boxes of the shared walls: centres, axes, half sizes, each (W, 2)
+    target: jax.Array  # (E, 2)
+    target_radius2: jax.Array  # (E,) squared arrival radius, m^2 (used when settings.arrival)
+    settings: Settings = Settings()
 
 
 class Env(NamedTuple):
@@ -98,6 +122,7 @@ class Env(NamedTuple):
     prox: jax.Array  # (8,) normalised proximity, as the controller will see it
     lum: jax.Array  # (8,) normalised light
     key: jax.Array  # typed PRNG key (used only with noise)
+    arrived: jax.Array  # () bool: the trial ended on arrival (only with settings.arrival)
 
 
 class Evaluation(NamedTuple):
@@ -108,7 +133,8 @@ class Evaluation(NamedTuple):
 
 
 # The World fields with an E (scenario) axis.
-_PER_SCENARIO = ("start", "lamps", "lamp_on", "origin", "field", "max_distance", "inv_max_distance")
+_PER_SCENARIO = ("start", "lamps", "lamp_on", "origin", "field", "max_distance", "inv_max_distance", "target",
+                 "target_radius2")
 _ROBOT_BODY = 1  # the robot is the first body after the world (checked in make_world)
 
 
@@ -121,8 +147,8 @@ def make_spec(capacity: int = 32, refactor_every: int = 64) -> ControllerSpec:
 def make_world(scenarios, dtype=jnp.float32, **mjcf_kw) -> World:
     """Builds the MJX model of the scenarios' shared arena and stacks their data.
 
-    All scenarios must have the same walls and bounds (one model serves them all, as in the
-    generated family); lamps are padded with lamps that are off.
+    All scenarios must have the same walls, bounds, robot settings and arrival rule (one model
+    serves them all, as in the generated families); lamps are padded with lamps that are off.
     """
     from mujoco import mjx
 
@@ -134,6 +160,9 @@ def make_world(scenarios, dtype=jnp.float32, **mjcf_kw) -> World:
         if not first.same_walls(sc) or sc.bounds != first.bounds:
             raise ValueError(f"scenarios evaluated together must share walls and bounds: {sc.name!r} differs "
                              f"from {first.name!r}")
+        if sc.robot != first.robot or (sc.target_radius > 0) != (first.target_radius > 0):
+            raise ValueError(f"scenarios evaluated together must share robot settings and the arrival rule: "
+                             f"{sc.name!r} differs from {first.name!r}")
     miss = mjcf.broadphase_misses(first, mjcf_kw.get("max_pairs", mjcf.MAX_PAIRS), n=20_000)
     if miss > 0:
         raise ValueError(f"MJX's broad phase would drop a touching wall at {miss:.2%} of positions in this arena; "
@@ -145,10 +174,13 @@ def make_world(scenarios, dtype=jnp.float32, **mjcf_kw) -> World:
     f = lambda a: jnp.asarray(np.asarray(a), dtype)  # noqa: E731
     return World(mx=mx, start=f([sc.start for sc in scenarios]), lamps=f(lamps), lamp_on=jnp.asarray(on),
                  origin=f([o for o, _ in fields]), field=f([fl for _, fl in fields]),
-                 max_distance=f([sc.max_distance for sc in scenarios]),
-                 inv_max_distance=f([1.0 / sc.max_distance for sc in scenarios]),
+                 max_distance=f([sc.normaliser_distance for sc in scenarios]),
+                 inv_max_distance=f([1.0 / sc.normaliser_distance for sc in scenarios]),
                  site_ids=jnp.asarray(_site_ids(m), jnp.int32),
-                 boxes=tuple(f(a) for a in robot.wall_boxes(first.walls, first.wall_thickness)))
+                 boxes=tuple(f(a) for a in robot.wall_boxes(first.walls, first.wall_thickness)),
+                 target=f([sc.target for sc in scenarios]),
+                 target_radius2=f([sc.target_radius ** 2 for sc in scenarios]),
+                 settings=Settings(robot=first.robot, arrival=first.target_radius > 0))
 
 
 def _site_ids(m):
@@ -184,7 +216,7 @@ def _sense(world: World, config: TaskConfig, d, sid, key):
     # to each lamp (t in units of that distance: a wall before t = 1 hides the lamp).
     t = robot.cast(jnp.concatenate([xy, jnp.broadcast_to(centre, lamps.shape)]),
                    jnp.concatenate([axis, lamps - centre]), world.boxes, jnp)
-    prox = robot.proximity(t[:8], jnp)
+    prox = robot.proximity(t[:8], jnp, world.settings.robot)
     lum = robot.light(xy, axis, lamps, world.lamp_on[sid], t[8:] >= 1.0, jnp)
     if config.sensor_noise > 0:
         key, k = jax.random.split(key)
@@ -200,7 +232,7 @@ def _init_env(world: World, config: TaskConfig, sid, key) -> Env:
     d = mjx.forward(world.mx, d.replace(qpos=world.start[sid].astype(d.qpos.dtype)))
     prox, lum, key = _sense(world, config, d, sid, key)
     alive = ~jnp.any(contact_distances(d) < 0)
-    return Env(d, sid, alive, jnp.zeros((), d.qpos.dtype), prox, lum, key)
+    return Env(d, sid, alive, jnp.zeros((), d.qpos.dtype), prox, lum, key, jnp.zeros((), bool))
 
 
 def _loop(world: World, config: TaskConfig, record: bool):
@@ -219,13 +251,25 @@ def _loop(world: World, config: TaskConfig, record: bool):
         v = jnp.clip(fmean(motors), 0.0, 1.0)
         a = jnp.max(env.prox)
         dist = jnp.clip(_geodesic(world, env.sid, xy) * world.inv_max_distance[env.sid], 0.0, 1.0)
-        acc = env.acc + jnp.where(env.alive, v * (1 - a) * (1 - dist), 0.0)
-        ctrl = jnp.concatenate([motors * robot.MAX_SPEED, jnp.zeros((1,), motors.dtype)]).astype(env.d.ctrl.dtype)
+        term = v * (1 - a) * (1 - dist)
+        arrived = env.arrived
+        if world.settings.arrival:
+            gap = xy - world.target[env.sid].astype(xy.dtype)
+            near = fsum(gap * gap, -1, jnp) <= world.target_radius2[env.sid].astype(xy.dtype)
+            arrived = arrived | (env.alive & near)
+            term = jnp.where(arrived, 1.0, term)
+            motors = jnp.where(arrived, 0.0, motors)  # parked at the target
+        acc = env.acc + jnp.where(env.alive, term, 0.0)
+        ctrl = jnp.concatenate([motors * world.settings.robot.max_speed,
+                                jnp.zeros((1,), motors.dtype)]).astype(env.d.ctrl.dtype)
         d = mjx.step(world.mx, env.d.replace(ctrl=ctrl))
-        alive = env.alive & ~jnp.any(contact_distances(d) < 0)
+        bump = jnp.any(contact_distances(d) < 0)
+        alive = env.alive & ~(bump & ~arrived) if world.settings.arrival else env.alive & ~bump
         prox, lum, key = _sense(world, config, d, env.sid, key)
         rec = (env.d.qpos, motors, env.alive, dist) if record else ()
-        return Env(d, env.sid, alive, acc, prox, lum, key), rec
+        if record and world.settings.arrival:
+            rec = rec + (arrived,)
+        return Env(d, env.sid, alive, acc, prox, lum, key, arrived), rec
 
     return observe, advance
 
@@ -276,10 +320,12 @@ def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskCo
     per = (envT.acc / config.steps).reshape(P, E)
     traj = None
     if record:
-        pose, motors, alive, dist, inputs = recs
+        pose, motors, alive, dist, *arrived, inputs = recs
         shape = lambda a: a.reshape((P, E) + a.shape[1:])  # noqa: E731
         traj = {"pose": shape(pose), "motors": shape(motors), "alive": shape(alive), "d": shape(dist),
                 "inputs": shape(inputs), "h": shape(hs)}
+        if arrived:
+            traj["arrived"] = shape(arrived[0])
     return Evaluation(fmean(per, 1), per, ~envT.alive.reshape(P, E), traj)
 
 
@@ -298,18 +344,43 @@ def fitness_bound(scenarios, steps: int = 500) -> np.ndarray:
     """An upper bound on each scenario's fitness, whatever the controller: (E,) in [0, 1].
 
     It takes v = 1 and a = 0 at every step and lets the geodesic distance fall as fast as the
-    robot can drive (full speed, one control period per step) from the start's distance to 0,
-    after which d stays 0. A real robot cannot do better: d is measured through the corridors,
-    so it shrinks by at most one step's travel per step, and full speed at d = 0 would need a
-    robot that drives on without leaving the target. It tells how far the paper's numbers
-    (best 0.87-0.88) are from what this arena allows.
+    robot can drive (its arena's full speed, one control period per step) from the start's
+    distance, never below 0. A real robot cannot do better: d is measured through the corridors,
+    so it shrinks by at most one step's travel per step (on the raster, whose corridors run along
+    its axes). Without arrival (the H-tree), d then stays 0 and each step earns 1, which over-credits
+    a dead end: there a robot cannot drive on at full speed without leaving the target. With
+    arrival (``target_radius`` > 0) it credits only what the protocol allows: the earliest step
+    at which the robot can be within the radius (the route less the largest geodesic distance of
+    a point within the radius of the target) and 1 for that step and each one left.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
-    per_step = robot.MAX_SPEED * mjcf.CONTROL_PERIOD
     t = np.arange(steps)  # d is read before each step's move, from the start's position at t = 0
-    return np.array([np.mean(1.0 - np.clip((sc.path_length - per_step * t) / sc.max_distance, 0.0, 1.0))
-                     for sc in scenarios])
+    out = []
+    for sc in scenarios:
+        per_step = sc.robot.max_speed * mjcf.CONTROL_PERIOD
+        left = sc.path_length - per_step * t
+        term = 1.0 - np.clip(left / sc.normaliser_distance, 0.0, 1.0)
+        if sc.target_radius > 0:
+            term = np.where(left <= _arrival_geodesic(sc), 1.0, term)
+        out.append(np.mean(term))
+    return np.array(out)
+
+
+def _arrival_geodesic(sc) -> float:
+    """The largest geodesic distance to the target of a raster node within ``target_radius`` plus
+    one raster cell of it (the bilinear read-back mixes neighbouring nodes): a robot that has
+    arrived reads at most this distance."""
+    from rfvjax.tasks.khepera.geometry import RASTER, segment_distance
+    from rfvjax.tasks.khepera.scenario import ROBOT_RADIUS
+
+    origin, field = sc.distance_field
+    ny, nx = field.shape
+    xy = origin + RASTER * np.stack(np.meshgrid(np.arange(nx), np.arange(ny), indexing="xy"), -1)
+    # Nodes where the robot's centre can be (less a raster cell of slack), within reach of the target.
+    room = (segment_distance(xy, sc.walls) - sc.wall_thickness / 2).min(-1) > ROBOT_RADIUS - RASTER
+    near = (np.linalg.norm(xy - sc.target, axis=-1) <= sc.target_radius + RASTER) & room
+    return float(field[near].max())
 
 
 def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(), key=None, *,
@@ -345,8 +416,10 @@ def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(),
         return (env, mem), rec
 
     (envT, _), recs = jax.lax.scan(body, (env0, mem0), None, length=config.steps)
-    pose, motors, alive, dist, inputs, mem = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs)
+    pose, motors, alive, dist, *arrived, inputs, mem = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs)
     traj = {"pose": pose, "motors": motors, "alive": alive, "d": dist, "inputs": inputs, "memory": mem}
+    if arrived:
+        traj["arrived"] = arrived[0]
     return envT.acc / config.steps, ~envT.alive, traj
 
 

@@ -14,16 +14,20 @@ def passages(sc: Scenario, xy: np.ndarray, radius: float = CELL) -> list:
     """When the robot passed each intersection, from its trajectory xy (T, 2).
 
     At intersection ``i`` the robot *arrives* at its first sample within ``radius`` (after it
-    left intersection ``i-1``) and *leaves* at the next sample farther than ``1.5 radius``.
+    left intersection ``i-1``) and *leaves* at the next sample farther than ``1.5 radius`` (or, at
+    the last one of a scenario with a ``target_radius``, at its arrival at the target).
 
     Returns one ``(arrive, leave)`` step pair per intersection, None from the first one not
     passed on.
     """
     xy = np.asarray(xy, np.float64)
     out, t = [], 0
-    for j in sc.intersections:
+    for i, j in enumerate(sc.intersections):
         near = np.flatnonzero(np.linalg.norm(xy[t:] - j, axis=1) < radius)
         far = np.flatnonzero(np.linalg.norm(xy[t + near[0]:] - j, axis=1) > 1.5 * radius) if len(near) else []
+        if not len(far) and len(near) and i == len(sc.intersections) - 1 and sc.target_radius > 0:
+            # A robot that arrived after the last intersection (and parked there) has left it.
+            far = np.flatnonzero(np.linalg.norm(xy[t + near[0]:] - sc.target, axis=1) <= sc.target_radius)
         if not len(far):
             break
         a = t + near[0]
