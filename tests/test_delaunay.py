@@ -89,6 +89,24 @@ def test_large_simplex_rule_matches_scipy_with_the_bounding_vertices(n, x64):
             assert np.abs(lv - mu).max() > 0.1
 
 
+def test_outside_hull_is_zero_exactly_inside_scipys_hull():
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(4)
+    sites = rng.uniform(0.2, 0.8, (12, 3))
+    x = np.concatenate([rng.random((1500, 3)), _inside_queries(rng, sites, 500)])
+    s, a = _padded(sites)
+    w = np.asarray(delaunay.outside_hull(jnp.asarray(s, jnp.float32), jnp.asarray(a), jnp.asarray(x, jnp.float32)))
+    inside = Delaunay(sites).find_simplex(x) >= 0
+    assert w.shape == (len(x),) and inside.sum() > 500 and (~inside).sum() > 500
+    assert np.all(w[inside] <= 1e-6) and np.all(w[~inside] > 1e-6)
+    # It grows with the distance from the hull: a far corner needs more virtual weight than a near point.
+    far = float(delaunay.outside_hull(jnp.asarray(sites), jnp.ones(12, bool), jnp.zeros(3)))
+    just_out = sites.min(0) - 0.02  # beyond every site's coordinates, so outside the hull, but close
+    near = float(delaunay.outside_hull(jnp.asarray(sites), jnp.ones(12, bool), jnp.asarray(just_out)))
+    assert far > near > 1e-6
+
+
 # ---------------------------------------------------------------- properties (hypothesis)
 N_P, K_P, Q_P = 3, 12, 32
 _prop = jax.jit(membership_info)

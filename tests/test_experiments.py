@@ -25,7 +25,7 @@ def test_ga_settings_are_the_engines():
     config = GAConfig(SPEC, pop_size=8, tournament_size=3, elites=2, init_rules=(2, 4))
     s = common.ga_settings(config)
     assert s == {"p_crossover": 0.8, "p_mutation": 0.3, "p_add": 0.1, "p_delete": 0.1, "tournament_size": 3,
-                 "elites": 2}
+                 "elites": 2, "out_of_hull": SPEC.out_of_hull}
     p = default_params()
     for k in ("p_crossover", "p_mutation", "p_add", "p_delete"):
         assert np.float32(s[k]) == np.asarray(getattr(p, k))

@@ -68,7 +68,7 @@ under vmap), :mod:`~rfvjax.delaunay.anchors` (cold queries), :mod:`~rfvjax.delau
 """
 
 from rfvjax.delaunay.anchors import Anchors, build_anchors, solve_from_anchors
-from rfvjax.delaunay.api import membership, membership_info, membership_trajectory
+from rfvjax.delaunay.api import membership, membership_info, membership_trajectory, outside_hull
 from rfvjax.delaunay.basis import refactor
 from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, OUT_OF_HULL, Info, LPState, SiteSet, build, check_out_of_hull
 from rfvjax.delaunay.readout import basic_weights, grouped, weights
@@ -96,5 +96,6 @@ __all__ = [
     "membership",
     "membership_info",
     "membership_trajectory",
+    "outside_hull",
     "track",
 ]

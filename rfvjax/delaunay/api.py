@@ -9,13 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.delaunay.anchors import build_anchors, solve_chunk
-from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, build, check_out_of_hull
+from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, build, check_out_of_hull, rhs
 from rfvjax.delaunay.readout import weights
 from rfvjax.delaunay.simplex import solve_primal
 from rfvjax.delaunay.tracking import track
-from rfvjax.ordered import first, twice
+from rfvjax.ordered import first, fsum, matvec, twice
 
-__all__ = ["membership", "membership_info", "membership_trajectory"]
+__all__ = ["membership", "membership_info", "membership_trajectory", "outside_hull"]
 
 def membership_info(sites, active, x, *, chunk: int = 1024, out_of_hull: str = DEFAULT_OUT_OF_HULL):
     """Like :func:`membership`, also returning :class:`Info` (convergence flag, pivot counts)."""
@@ -26,23 +26,25 @@ def membership_info(sites, active, x, *, chunk: int = 1024, out_of_hull: str = D
     return _membership_info(sites, active, x, chunk, out_of_hull)
 
 
-@functools.partial(jax.jit, static_argnums=(3, 4))
-def _membership_info(sites, active, x, chunk, out_of_hull):
+@functools.partial(jax.jit, static_argnums=(3, 4, 5))
+def _membership_info(sites, active, x, chunk, out_of_hull, outside=False):
     # Jitted here so that eager callers compile once per shape; inside a caller's jit it inlines.
+    # ``outside`` reads the virtual weight off the optimal basis instead of the memberships.
     n = sites.shape[1]
     batch = x.shape[:-1]
     flat = x.reshape((-1, n))
+    read = _virtual_weight if outside else weights
 
     def solve(qs):
         st = solve_chunk(ss, anchors, qs)
-        return jax.vmap(lambda s, q: weights(ss, s, q))(st, qs), st.converged, st.pivots
+        return jax.vmap(lambda s, q: read(ss, s, q))(st, qs), st.converged, st.pivots
 
     Q = flat.shape[0]
     if Q == 1:
         # A batch of one is squeezed away and compiled with other fusions (fused multiply-adds
         # round differently): a lone query is solved as two, so that it gets the bits it gets
         # in any batch.
-        mu, info = first(_membership_info(sites, active, twice(flat), chunk, out_of_hull))
+        mu, info = first(_membership_info(sites, active, twice(flat), chunk, out_of_hull, outside))
         return mu.reshape(batch + mu.shape[1:]), Info(info.converged.reshape(batch), info.pivots.reshape(batch))
     ss = build(sites, active, out_of_hull)
     anchors = build_anchors(ss, sites, active)
@@ -50,11 +52,32 @@ def _membership_info(sites, active, x, chunk, out_of_hull):
         pad = (-Q) % chunk
         padded = jnp.concatenate([flat, jnp.broadcast_to(flat[-1:], (pad, n))]) if pad else flat
         mu, conv, piv = jax.lax.map(solve, padded.reshape((-1, chunk, n)))
-        mu, conv, piv = mu.reshape((-1, mu.shape[-1]))[:Q], conv.reshape(-1)[:Q], piv.reshape(-1)[:Q]
+        mu, conv, piv = mu.reshape((-1,) + mu.shape[2:])[:Q], conv.reshape(-1)[:Q], piv.reshape(-1)[:Q]
     else:
         mu, conv, piv = solve(flat)
-    K = sites.shape[0]
-    return mu.reshape(batch + (K,)), Info(conv.reshape(batch), piv.reshape(batch))
+    return mu.reshape(batch + mu.shape[1:]), Info(conv.reshape(batch), piv.reshape(batch))
+
+
+def _virtual_weight(ss, st, x):
+    K = ss.rep.shape[0]
+    b = rhs(x)
+    xB = matvec(st.Binv, b)
+    xB = xB + matvec(st.Binv, b - matvec(ss.A[:, st.basis], xB))  # one refinement step, as in weights
+    return fsum(jnp.where(st.basis >= K, jnp.maximum(xB, 0.0), 0.0))
+
+
+def outside_hull(sites, active, x, *, chunk: int = 1024):
+    """How far queries ``x`` (..., n) lie outside the convex hull of the active sites: the least
+    total weight that a convex combination of the sites and the bounding simplex's vertices must
+    put on those vertices. Exactly 0 inside the hull (up to rounding, ~1e-6 in float32), growing
+    towards 1 far from it; the same for every out-of-hull rule, since it is the hull's geometry.
+    Returns (...,) floats. Where it is positive, memberships come from the out-of-hull rule
+    alone: the fraction of a controller's steps with ``outside_hull > 1e-5`` says how much of
+    its behaviour that rule decides."""
+    if not isinstance(chunk, (int, np.integer)) or chunk < 2:
+        raise ValueError(f"chunk must be an int >= 2, got {chunk!r}")
+    sites, active, x = _check(sites, active, x)
+    return _membership_info(sites, active, x, chunk, "least-virtual", True)[0]
 
 
 def membership(sites, active, x, *, chunk: int = 1024, out_of_hull: str = DEFAULT_OUT_OF_HULL):

@@ -47,7 +47,9 @@ def ga_settings(config, params=None) -> dict:
     params = default_params() if params is None else params
     rates = {k: float(np.format_float_positional(np.asarray(getattr(params, k))[()]))
              for k in params._fields if k.startswith("p_")}
-    return {**rates, "tournament_size": config.tournament_size, "elites": config.elites}
+    # The out-of-hull rule changes what every controller computes, so a summary names it.
+    return {**rates, "tournament_size": config.tournament_size, "elites": config.elites,
+            "out_of_hull": config.spec.out_of_hull}
 
 
 def markdown_table(header, rows, *, tight_blanks: bool = False) -> str:

@@ -77,11 +77,14 @@ def table1(summaries, *, benchmark: bool = False) -> str:
 
 
 def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: int = 0, pop_size: int = 50,
-        chunk: int = 20, finetune=None, resume: bool = False, progress: bool = True) -> dict:
+        chunk: int = 20, finetune=None, resume: bool = False, progress: bool = True,
+        out_of_hull: str | None = None) -> dict:
     """Runs the protocol and writes the results folder; returns the summary dict.
 
     The defaults are the paper's protocol (``rfvjax plant`` takes its own from here).
     ``finetune`` is None (the paper's GA) or a :class:`~rfvjax.evolution.FinetuneConfig`.
+    ``out_of_hull``: the membership rule outside the sites' hull (default the library's,
+    :data:`rfvjax.delaunay.DEFAULT_OUT_OF_HULL`).
     """
     if runs < 1 or generations < 1 or pop_size < 2 or chunk < 1:
         raise ValueError("runs, generations and chunk must be >= 1 and pop_size >= 2")
@@ -96,7 +99,7 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    spec = plant.make_spec()
+    spec = plant.make_spec() if out_of_hull is None else plant.make_spec(out_of_hull=out_of_hull)
     config = GAConfig(spec, pop_size=pop_size, init_rules=(plant.MIN_RULES, 12))
     fitness = plant.paper_fitness(spec)
     label = "rfvjax GA" + (" + fine-tuning" if finetune is not None else "")

@@ -57,11 +57,12 @@ PAPER_TABLE1 = {
 }
 
 
-def make_spec(capacity: int = CAPACITY, refactor_every: int = 64) -> ControllerSpec:
+def make_spec(capacity: int = CAPACITY, refactor_every: int = 64,
+              out_of_hull: str = ControllerSpec.out_of_hull) -> ControllerSpec:
     """Two inputs [y_r(t+1), y_p(t)], one output u(t), one internal unit."""
     lo, hi = BOUNDS
     return ControllerSpec(n_inputs=2, n_outputs=1, n_internal=1, capacity=capacity, input_low=(lo, lo),
-                          input_high=(hi, hi), refactor_every=refactor_every)
+                          input_high=(hi, hi), refactor_every=refactor_every, out_of_hull=out_of_hull)
 
 
 def excitation(T: int = T, *, periods=(25.0, 64.0), amplitudes=(0.2, 0.4), dtype=np.float64) -> np.ndarray:
