@@ -13,16 +13,22 @@ together (:func:`rfvjax.describe.firing_table`). Paths end at the first bump, as
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
+from rfvjax import xla  # noqa: E402  (no backend yet)
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+# MJX batch-invariant, as in the commands: each robot gets the bits it gets in the experiment.
+# Before the imports below, which create jax arrays.
+xla.configure()
 
-from rfvjax import describe, rules, xla
-from rfvjax.controller import Controller, normalize_inputs
-from rfvjax.tasks.khepera import apriori_path, scenario, sim
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from rfvjax import describe, rules  # noqa: E402
+from rfvjax.controller import Controller, normalize_inputs  # noqa: E402
+from rfvjax.tasks.khepera import apriori_path, scenario, sim  # noqa: E402
 
 STEPS = 500
 
@@ -47,8 +53,6 @@ def main(argv=None):
     if len(argv) != 1:
         raise SystemExit(__doc__)
     out = Path(argv[0])
-    # MJX batch-invariant, as in the commands: each robot gets the experiment's bits (no backend yet).
-    xla.configure()
     spec = sim.make_spec(capacity=32)
     scs = scenario.family(scenario.TRAIN)
     world = sim.make_world(scs)

@@ -108,17 +108,19 @@ def rule_text(spec: ControllerSpec, ctrl: Controller, names: dict | None = None,
     sd = max(digits - 1, 1)
 
     idx = np.flatnonzero(active)
+    what = f"outputs {', '.join(outs[:spec.n_outputs]) or 'none'}"
+    if spec.n_internal:
+        fed = ", ".join(outs[spec.n_outputs:])
+        what += (f"; {fed} is the next value of the internal unit " if spec.n_internal == 1 else
+                 f"; {fed} are the next values of the internal units ") + ", ".join(nm["internal_names"])
     lines = [
         f"{len(idx)} rule{'s' if len(idx) != 1 else ''} ({int((active & frozen).sum())} frozen) over "
-        f"I = ({', '.join(ins)}); outputs {', '.join(outs[:spec.n_outputs]) or 'none'}"
-        + (f"; {', '.join(outs[spec.n_outputs:])} "
-           + ("is the next value of the internal unit " if spec.n_internal == 1
-              else "are the next values of the internal units ")
-           + f"{', '.join(nm['internal_names'])}" if spec.n_internal else "") + ".",
+        f"I = ({', '.join(ins)}); {what}.",
         "Sites are in normalised input coordinates, [0, 1] each"
         + (" (raw units in parentheses)" if raw else "") + "; the consequents act on the normalised inputs.",
         "Rule k fires with the barycentric weight of the input in the Delaunay simplex that contains it: "
-        "1 at its own site, falling linearly to 0 at its neighbours' sites, the weights summing to 1.",
+        "1 at its own site, falling linearly to 0 at its neighbours' sites, the weights summing to 1 "
+        "(outside the sites' convex hull, the continuous extension of rfvjax.delaunay).",
     ]
     for k in idx:
         conds = []
