@@ -1,12 +1,15 @@
 """The evolutionary-robotics experiment (paper section 5.2, Table 2): protocol, results, figures.
 
-``run(...)`` evolves controllers for the Khepera light-signal task in two conditions, each with
+``run(...)`` evolves controllers for the Khepera light-signal task, on the paper arena by default
+(``arena="paper"``, :mod:`rfvjax.tasks.khepera.paper_arena`; ``arena="htree"`` is the harder
+H-tree variant, :mod:`rfvjax.tasks.khepera.maze`), in two conditions, each with
 all its runs batched in one program sharded over the devices: ``plain`` (the RFV GA) and
 ``apriori`` (the same, with the six frozen rules of the paper's Table 3, the internal unit as a
 "light seen" flag). Then it evaluates every run's best controller on all eight scenarios for
 ``eval_steps`` steps and writes to ``out``:
 
-* ``summary.json``: settings, per-run best fitness as the GA recorded it and re-evaluated alone
+* ``summary.json``: settings (the arena included, ``protocol.arena``), per-run best fitness as the
+  GA recorded it and re-evaluated alone
   (see ``_reevaluate_alone``), statistics (mean / best / variance), turn
   accuracy on the held-out scenarios, the internal unit's correlation with "a lamp was seen
   since the last intersection", the arena's upper bound on fitness
@@ -35,12 +38,15 @@ from rfvjax import xla
 from rfvjax.experiments.common import (atomic_write, compile_clock, ga_settings, machine, markdown_table, savefig,
                                        stats, versions)
 
-__all__ = ["run", "table2", "PAPER_TABLE2", "CONDITIONS", "lamp_flag", "semantics", "FULL", "REDUCED"]
+__all__ = ["run", "table2", "PAPER_TABLE2", "CONDITIONS", "ARENAS", "lamp_flag", "semantics", "FULL", "REDUCED"]
 
 # The paper's Table 2: fitness over 10 runs of 200 generations (1 is best).
 PAPER_TABLE2 = {"RFV": {"mean": 0.7728, "best": 0.8723, "var": 0.0686},
                 "RFV + a-priori": {"mean": 0.8510, "best": 0.8835, "var": 0.0255}}
 CONDITIONS = {"plain": "RFV", "apriori": "RFV + a-priori"}
+ARENAS = ("paper", "htree")  # the first is the default
+_BOUND_LABEL = {"paper": "full speed along the route, no proximity penalty, arrival at the earliest step",
+                "htree": "full speed along the route, no proximity penalty"}
 FULL = {"runs": 10, "generations": 200}  # the paper's protocol
 REDUCED = {"runs": 2, "generations": 25}  # a few minutes on a laptop
 FIGURE_SCENARIO = "LRR"  # held out; left first, so the signal must be forgotten after the first turn
@@ -111,15 +117,17 @@ def table2(summaries, *, benchmark: bool = False) -> str:
     header = ["method" if benchmark else "condition", *head, *what, *wall]
     rows = [[f"{k} (paper)", "10 x 200", f"{v['mean']:.4f}", f"{v['best']:.4f}", f"{v['var']:.4f}", "", "", ""]
             + [""] * len(wall) for k, v in PAPER_TABLE2.items()]
-    bounds = set()
+    bounds, arenas = set(), set()
     for s in summaries:
         pr = s["protocol"]
         rxg = f"{pr['runs']} x {pr['generations']}"
+        arena = pr.get("arena")  # None: a summary written before the paper arena (the H-tree)
+        arenas.add(arena)
         bounds.add(f"{s['fitness_bound']['mean']:.4f}")
         ours, alone = [], []
         for cond, r in s["conditions"].items():
             f, b = r["fitness"], r["best_controller"]
-            name = f"rfvjax {CONDITIONS[cond]}"
+            name = f"rfvjax {CONDITIONS[cond]}" + (f" ({arena} arena)" if arena else "")
             ours.append([name if benchmark else f"**{name}**", rxg, f"{f['mean']:.4f}", f"{f['best']:.4f}",
                          f"{f['var']:.4f}", f"{b['held_out_turns_correct']:.0%}",
                          f"{r['held_out_turns_correct_mean']:.0%}", f"{b['semantics']:.2f}"]
@@ -133,17 +141,20 @@ def table2(summaries, *, benchmark: bool = False) -> str:
         else:
             rows += ours + [row for row in alone if row is not None]
     bound = " / ".join(sorted(bounds))
+    where = "this arena" if arenas <= {None} else "the " + " / ".join(sorted(a or "htree" for a in arenas)) + " arena"
     if benchmark:
-        rows.append(["upper bound on this arena (`sim.fitness_bound`)", "", bound, "", "", "", "", "", ""])
+        rows.append([f"upper bound on {where} (`sim.fitness_bound`)", "", bound, "", "", "", "", "", ""])
     else:
-        rows.append(["upper bound on this arena (full speed along the route, no proximity penalty)", "", bound, bound,
-                     "", "", "", ""])
+        label = _BOUND_LABEL["htree"] if arenas <= {None} else "; ".join(_BOUND_LABEL[a or "htree"] for a in sorted(
+            arenas, key=str))
+        rows.append([f"upper bound on {where} ({label})", "", bound, bound, "", "", "", ""])
     return markdown_table(header, rows, tight_blanks=not benchmark)
 
 
 def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int = REDUCED["generations"],
         seed: int = 0, pop_size: int = 50, chunk: int = 5, apriori=None, conditions=("plain", "apriori"),
-        steps: int = 500, eval_steps: int = 800, resume: bool = False, progress: bool = True) -> dict:
+        steps: int = 500, eval_steps: int = 800, resume: bool = False, progress: bool = True,
+        arena: str = "paper") -> dict:
     """Runs the protocol for each condition and writes the results folder; returns the summary.
 
     The defaults are a reduced protocol (:data:`REDUCED`; :data:`FULL` is the paper's);
@@ -154,12 +165,16 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
       conditions: any of "plain", "apriori", in order.
       steps: control steps per training scenario (the paper's s = 500).
       eval_steps: steps of the final evaluation on all eight scenarios (the paper's 800).
+      arena: ``"paper"`` (the default, :mod:`rfvjax.tasks.khepera.paper_arena`) or ``"htree"``
+        (the harder H-tree variant, :mod:`rfvjax.tasks.khepera.maze`).
     """
     if runs < 1 or generations < 1 or pop_size < 2 or chunk < 1 or steps < 1 or eval_steps < 1:
         raise ValueError("runs, generations, chunk, steps and eval_steps must be >= 1 and pop_size >= 2")
     conditions = tuple(conditions)
     if not conditions or any(c not in CONDITIONS for c in conditions) or len(set(conditions)) != len(conditions):
         raise ValueError(f"conditions must be distinct names among {list(CONDITIONS)}, got {list(conditions)}")
+    if arena not in ARENAS:
+        raise ValueError(f"arena must be one of {', '.join(ARENAS)}, got {arena!r}")
     import jax
     import matplotlib
 
@@ -176,12 +191,13 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     spec = sim.make_spec(capacity=32)
     apriori_path = Path(apriori) if apriori is not None else K.apriori_path()
     apriori_ctrl = rules.load(apriori_path, spec=spec)[1] if "apriori" in conditions else None
-    train, everything = family(TRAIN), family()
+    train, everything = family(TRAIN, arena=arena), family(arena=arena)
     world = sim.make_world(train)
     fitness = sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps))  # one function object: one compilation
     bound = sim.fitness_bound(train, steps)
     config = GAConfig(spec, pop_size=pop_size, maximize=True, init_rules=(spec.n_rule_inputs + 1, 16))
-    print(f"Khepera light-signal task: {', '.join(conditions)}; {runs} runs x {generations} generations, "
+    print(f"Khepera light-signal task ({arena} arena): {', '.join(conditions)}; {runs} runs x {generations} "
+          f"generations, "
           f"population {pop_size}, {len(train)} scenarios x {steps} steps, on {len(jax.devices())} "
           f"{jax.devices()[0].platform} device(s); results go to {out.resolve()}")
     compile_s = compile_clock()
@@ -198,7 +214,8 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
                                f"training fitness {res[cond]['fitness_alone_per_run'][i]:.4f} alone, "
                                f"{res[cond]['fitness_per_run'][i]:.4f} in the GA")
     _figures(out, res, curves, tr, everything, conditions, runs=runs, generations=generations, eval_steps=eval_steps)
-    protocol = {"runs": runs, "generations": generations, "pop_size": pop_size, "seed": seed, **ga_settings(config),
+    protocol = {"arena": arena, "runs": runs, "generations": generations, "pop_size": pop_size, "seed": seed,
+                **ga_settings(config),
                 "capacity": spec.capacity, "init_rules": list(config.init_rules), "train": list(TRAIN),
                 "held_out": list(HELD_OUT), "steps": steps, "eval_steps": eval_steps,
                 "apriori_rules": str(apriori_path) if "apriori" in conditions else None,
