@@ -232,3 +232,149 @@ def test_benchmark_baseline_controller_and_native_loop():
     np.testing.assert_allclose(ctrl(I.astype(np.float64)), want, atol=1e-4)
     fit = bk.native_loop(khepera_family(["LRL"]), pop, steps=5, nthread=1)
     assert fit.shape == (2,) and np.isfinite(fit).all()
+
+
+# --- the paper arena ---------------------------------------------------------------------------
+# One more run_policy program: a dispatcher over the paper arena's hand-written controllers and
+# replayed controls, on its eight-scenario world.
+
+from rfvjax.tasks.khepera import paper_arena, turns  # noqa: E402
+
+PAPER = paper_arena.family()
+WORLD_P = sim.make_world(PAPER)
+POLICIES_P = policies.for_arena("paper")
+MODES_P = {"braitenberg": 0, "light_memory": 1, "memoryless": 2, "wrong_turn": 3, "replay": 4}
+TRAIN_IDX = [[sc.name for sc in PAPER].index(n) for n in S.TRAIN]
+HELD_IDX = [[sc.name for sc in PAPER].index(n) for n in S.HELD_OUT]
+T_REPLAY_P = 120
+REPLAY_P = np.ones((len(PAPER), T_REPLAY_P, 2))  # forward into J1's wall on the odd ones, random wheels on the even
+REPLAY_P[0::2, 10:] = _rng.uniform(-1, 1, (len(PAPER) // 2, T_REPLAY_P - 10, 2))
+_REPLAY_P = jnp.asarray(np.pad(REPLAY_P, ((0, 0), (0, 500 - T_REPLAY_P), (0, 0))), jnp.float32)
+
+
+def _dispatch_p(x, mem):
+    """Memory (flag, turn steps left, heading, mode, t, scenario)."""
+    mode, t, e = mem[3].astype(jnp.int32), mem[4].astype(jnp.int32), mem[5].astype(jnp.int32)
+
+    def replay(x, m):
+        return _REPLAY_P[e, t], m
+
+    y, m2 = jax.lax.switch(mode, [POLICIES_P.braitenberg, POLICIES_P.light_memory, POLICIES_P.memoryless,
+                                  POLICIES_P.wrong_turn, replay], x, mem[:3])
+    return y, jnp.concatenate([m2, mem[3:4], mem[4:5] + 1, mem[5:6]])
+
+
+@jax.jit
+def _run_all_p(world, mode):
+    E = world.start.shape[0]
+    mem0 = jnp.zeros((E, 6), jnp.float32).at[:, 3].set(mode).at[:, 5].set(jnp.arange(E, dtype=jnp.float32))
+    fit, bumped, tr = sim.run_policy(world, _dispatch_p, mem0, CFG500, memory_per_scenario=True)
+    return fit, bumped, {k: tr[k] for k in ("pose", "alive", "inputs", "arrived")}
+
+
+_RUNS_P = {}
+
+
+def run_p(mode: str):
+    if mode not in _RUNS_P:
+        _RUNS_P[mode] = jax.tree.map(np.asarray, _run_all_p(WORLD_P, MODES_P[mode]))
+    return _RUNS_P[mode]
+
+
+def _native_p(policy, T=500):
+    """The paper arena in native MuJoCo: a policy (vmapped, eager) or a control sequence (E, T, 2)."""
+    env = native.NativeRobots(PAPER)
+    x = env.reset()
+    f = jax.jit(jax.vmap(policy)) if callable(policy) else None
+    mem = np.zeros((len(PAPER), 3), np.float32)
+    poses, alive, inputs, arrived = [], [], [], []
+    for t in range(T):
+        poses.append(env.pose), alive.append(env.alive.copy()), inputs.append(x)
+        if f is None:
+            y = policy[:, t]
+        else:
+            y, mem = f(jnp.asarray(x, jnp.float32), mem)
+        x = env.step(np.asarray(y, np.float64))
+        arrived.append(env.arrived.copy())  # arrived at step t (judged at its start), as sim records it
+    return env, *(np.stack(a, 1) for a in (poses, alive, inputs, arrived))
+
+
+def test_paper_arena_mjx_matches_native_mujoco():
+    # The same controls: positions, bumps, inputs and fitness, as on the H-tree.
+    fit, bumped, tr = run_p("replay")
+    env, poses, alive, inputs, _ = _native_p(REPLAY_P, T_REPLAY_P)
+    T = T_REPLAY_P
+    np.testing.assert_allclose(tr["pose"][:, :T, :2], poses[..., :2], atol=5e-5)
+    np.testing.assert_allclose(tr["pose"][:, :T, 2], poses[..., 2], atol=1e-4)
+    first = lambda a: [int(np.argmin(r)) if not r.all() else None for r in a]  # noqa: E731
+    assert first(tr["alive"][:, :T]) == first(alive)
+    assert all(b is not None for b in first(alive)[1::2])  # straight ahead does hit J1's wall
+    np.testing.assert_allclose(tr["inputs"][:, :T], inputs, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(fit) * 500 / T, env.fitness, rtol=1e-4, atol=1e-6)
+    # A closed loop with arrival: the memory controller arrives at the same step in both.
+    fit, _, tr = run_p("light_memory")
+    env, poses, _, _, arrived = _native_p(POLICIES_P.light_memory)
+    assert (tr["arrived"].argmax(1) == arrived.argmax(1)).all() and arrived[:, -1].all()
+    np.testing.assert_allclose(tr["pose"][..., :2], poses[..., :2], atol=1e-3)
+    np.testing.assert_allclose(fit, env.fitness, atol=1e-4)
+
+
+def test_paper_arena_needs_memory_and_reaches_the_papers_figures():
+    correct, fit, bumped = {}, {}, {}
+    for mode in ("light_memory", "memoryless", "wrong_turn", "braitenberg"):
+        fit[mode], bumped[mode], tr = run_p(mode)
+        correct[mode] = [turns.turns_taken(sc, tr["pose"][e, :, :2]) == list(sc.turns) for e, sc in enumerate(PAPER)]
+        assert not bumped[mode].any(), mode  # 14.4 mm steps, IR 0 beyond 4 cm, readings one step old: no bump
+    assert all(correct["light_memory"])
+    assert correct["memoryless"] == [sc.name == "RRR" for sc in PAPER]  # the lamp is out of sight at the junction
+    assert not any(correct["wrong_turn"])
+    train = {m: float(f[TRAIN_IDX].mean()) for m, f in fit.items()}
+    assert train["light_memory"] >= 0.8835  # the paper's best with a-priori rules
+    assert fit["light_memory"][HELD_IDX].mean() >= 0.8835
+    assert train["memoryless"] <= 0.5 and train["wrong_turn"] <= 0.5 and train["braitenberg"] <= 0.5
+
+
+def test_paper_arena_bound_holds_and_is_near_the_best_controller():
+    bound = sim.fitness_bound(PAPER, 500)
+    for sc, b in zip(PAPER, bound):  # the same by a plain loop: full speed along the route, then arrival
+        arrive = sim._arrival_geodesic(sc)
+        assert sc.target_radius <= arrive < sc.target_radius + 0.05
+        ref, left = 0.0, sc.path_length
+        for _ in range(500):
+            ref += 1.0 if left <= arrive else 1 - min(max(left / sc.normaliser_distance, 0.0), 1.0)
+            left -= sc.robot.max_speed * mjcf.CONTROL_PERIOD
+        assert b == pytest.approx(ref / 500, abs=1e-12)
+    for mode in MODES_P:
+        assert (run_p(mode)[0] <= bound).all(), mode
+    # Informative: the memory controller gets within 0.07 of it on every scenario (0.89 of 0.95).
+    assert (bound - run_p("light_memory")[0] < 0.07).all()
+
+
+@pytest.mark.slow
+def test_paper_arena_table3_rules_alone_keep_the_lamp_flag_up_to_the_first_junction():
+    # The paper's a-priori rules (Table 3) alone, loaded as the experiment loads them: in the paper
+    # arena the side sensors read 0, so the inputs stay where the rules' sites are. The flag y1
+    # integrates the light while the lamp is in sight, is >= 0.9 from when it is out of sight to
+    # the first junction, stays <= 0.1 when the lamp is off, and the robot drives straight: its
+    # only bump is J1's front wall. (It depends on how memberships extend outside the sites' hull.)
+    from rfvjax import rules
+    from rfvjax.tasks import khepera as K
+
+    spec = sim.make_spec(capacity=16)
+    ctrl = rules.load(K.apriori_path(), spec=spec)[1]
+    pop = jax.tree.map(lambda a: jnp.asarray(a)[None], ctrl)
+    ev = sim.evaluate_jit(WORLD_P, spec, pop, sim.TaskConfig(steps=40), record=True)
+    tr = jax.tree.map(lambda a: np.asarray(a)[0], ev.trajectory)
+    for e, sc in enumerate(PAPER):
+        y1, G, C = tr["h"][e, :, 0], tr["inputs"][e, :, 4], tr["inputs"][e, :, 1]
+        wall = int(np.argmax(C > 0))  # the first reading of J1's front wall
+        assert 20 < wall < 35
+        if sc.lamp_on[0]:
+            gone = int(np.flatnonzero(G[:wall] > 0).max()) + 1  # the lamp is out of sight from here
+            assert (y1[gone:wall] >= 0.9).all() and (np.diff(y1[:gone]) >= -1e-6).all()
+        else:
+            assert (G[:wall] == 0).all() and (y1[:wall] <= 0.1).all()
+        xy = tr["pose"][e, :, :2]
+        assert np.abs(xy[:wall + 1, 0]).max() < 1e-3  # straight up the stem to J1: no side wall
+        dead = np.flatnonzero(~tr["alive"][e])
+        assert len(dead) == 0 or dead[0] > wall  # no bump before J1's front wall is in reach

@@ -52,7 +52,7 @@ stays as a harder variant. Every choice, with its source ("ours" where the sourc
   earliest step the route allows, then 1. *Source:* ours.
 
 Measured (native MuJoCo and MJX agree, ``tests/test_khepera_sim.py``): the hand-written memory
-controller turns correctly at every junction of all eight scenarios, arrives after 136-144 steps
+controller turns correctly at every junction of all eight scenarios, arrives after 134-142 steps
 and scores about 0.89 on :data:`.maze.TRAIN` (the paper's best with a-priori rules is 0.8835);
 the memoryless one and a controller that turns the wrong way at every junction score below 0.4;
 the bound is about 0.95.
