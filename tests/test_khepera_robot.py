@@ -54,3 +54,26 @@ def test_sensor_curves_match_the_documented_model():
     assert robot.light(xy, ax, np.array([[0.1, 0.0]]), np.array([False]), vis)[0] == 0.0  # off
     two = robot.light(xy, ax, np.array([[0.01, 0.0], [0.02, 0.0]]), np.array([True, True]), np.array([True, True]))
     assert two[0] == 1.0  # clipped
+
+
+def test_paper_arena_ir_curve_through_a_c_rangefinder():
+    # The steep Khepera curve of the paper arena (1 up to 2 cm, 0 from 4 cm), read through MuJoCo's
+    # rangefinder with the arena's cutoff; the H-tree keeps its own (the module constants).
+    from rfvjax.tasks.khepera import paper_arena
+
+    sc = paper_arena.family(["LLL"])[0]
+    m = mjcf.model(sc)
+    d = mujoco.MjData(m)
+    front = 0.095  # face of J1's front wall (0.1 minus half the thickness)
+    for gap, want in ((0.005, 1.0), (0.02, 1.0), (0.025, 0.5 * (1 + math.cos(math.pi / 4))), (0.03, 0.5),
+                      (0.039, 0.5 * (1 + math.cos(math.pi * 0.95))), (0.041, 0.0), (0.07, 0.0)):
+        d.qpos[:] = [0.0, front - 0.0245 - gap, math.pi / 2]
+        mujoco.mj_forward(m, d)
+        p = robot.proximity(d.sensordata.copy(), np, sc.robot)
+        assert p[2] == pytest.approx(want, abs=1e-9) and p[3] == pytest.approx(want, abs=1e-9), gap
+    assert robot.HTREE == robot.Params(robot.MAX_SPEED, "quadratic", robot.IR_RANGE, 0.0)
+    assert robot.KHEPERA.max_speed * mjcf.CONTROL_PERIOD == pytest.approx(0.0144)  # Evorobot's 14.4 mm a step
+    with pytest.raises(ValueError, match="ir_curve"):
+        robot.Params(ir_curve="linear")
+    with pytest.raises(ValueError, match="ir_full < ir_range"):
+        robot.Params(ir_curve="khepera", ir_range=0.04, ir_full=0.04)
