@@ -154,7 +154,7 @@ def table2(summaries, *, benchmark: bool = False) -> str:
 def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int = REDUCED["generations"],
         seed: int = 0, pop_size: int = 50, chunk: int = 5, apriori=None, conditions=("plain", "apriori"),
         steps: int = 500, eval_steps: int = 800, resume: bool = False, progress: bool = True,
-        arena: str = "paper") -> dict:
+        arena: str = "paper", out_of_hull: str | None = None) -> dict:
     """Runs the protocol for each condition and writes the results folder; returns the summary.
 
     The defaults are a reduced protocol (:data:`REDUCED`; :data:`FULL` is the paper's);
@@ -167,6 +167,8 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
       eval_steps: steps of the final evaluation on all eight scenarios (the paper's 800).
       arena: ``"paper"`` (the default, :mod:`rfvjax.tasks.khepera.paper_arena`) or ``"htree"``
         (the harder H-tree variant, :mod:`rfvjax.tasks.khepera.maze`).
+      out_of_hull: the membership rule outside the sites' hull (default the library's,
+        :data:`rfvjax.delaunay.DEFAULT_OUT_OF_HULL`); the a-priori rules (a version 1 file) take it.
     """
     if runs < 1 or generations < 1 or pop_size < 2 or chunk < 1 or steps < 1 or eval_steps < 1:
         raise ValueError("runs, generations, chunk, steps and eval_steps must be >= 1 and pop_size >= 2")
@@ -188,7 +190,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    spec = sim.make_spec(capacity=32)
+    spec = sim.make_spec(capacity=32) if out_of_hull is None else sim.make_spec(capacity=32, out_of_hull=out_of_hull)
     apriori_path = Path(apriori) if apriori is not None else K.apriori_path()
     apriori_ctrl = rules.load(apriori_path, spec=spec)[1] if "apriori" in conditions else None
     train, everything = family(TRAIN, arena=arena), family(arena=arena)

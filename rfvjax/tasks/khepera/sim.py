@@ -138,10 +138,11 @@ _PER_SCENARIO = ("start", "lamps", "lamp_on", "origin", "field", "max_distance",
 _ROBOT_BODY = 1  # the robot is the first body after the world (checked in make_world)
 
 
-def make_spec(capacity: int = 32, refactor_every: int = 64) -> ControllerSpec:
+def make_spec(capacity: int = 32, refactor_every: int = 64,
+              out_of_hull: str = ControllerSpec.out_of_hull) -> ControllerSpec:
     """The paper's controller shape: 5 inputs [L, C, R, B, G] in [0, 1], 2 motors, 1 internal unit."""
     return ControllerSpec(n_inputs=5, n_outputs=2, n_internal=1, capacity=capacity, input_low=(0.0,) * 5,
-                          input_high=(1.0,) * 5, refactor_every=refactor_every)
+                          input_high=(1.0,) * 5, refactor_every=refactor_every, out_of_hull=out_of_hull)
 
 
 def make_world(scenarios, dtype=jnp.float32, **mjcf_kw) -> World:
