@@ -2,7 +2,8 @@
 
 For the paper's Table 3 rules alone and for the best controllers of an ``rfvjax khepera``
 results folder (``best_plain.json``, ``best_apriori.json``, those it has), runs the four
-training scenarios for 500 steps and prints, per scenario, how long the robot lasts, the turns
+training scenarios of the folder's arena (its ``summary.json``; the experiment's default without
+one) for 500 steps and prints, per scenario, how long the robot lasts, the turns
 it takes, the share of the membership weight on frozen (a-priori) rules along its path and its
 mean forward speed; then, per controller, the firing table of its rules over the four paths
 together (:func:`rfvjax.describe.firing_table`). Paths end at the first bump, as the fitness does.
@@ -28,6 +29,7 @@ import numpy as np  # noqa: E402
 
 from rfvjax import describe, rules  # noqa: E402
 from rfvjax.controller import Controller, normalize_inputs  # noqa: E402
+from rfvjax.jsonio import read_json  # noqa: E402
 from rfvjax.tasks.khepera import apriori_path, scenario, sim  # noqa: E402
 
 STEPS = 500
@@ -48,13 +50,26 @@ def _paths(spec, tr, i, E):
     return out
 
 
+def _arena(out: Path) -> str:
+    """The arena the folder's controllers were evolved in (its summary.json; a summary without
+    the key predates the paper arena: the H-tree), else the experiment's default."""
+    from rfvjax.experiments import khepera
+
+    summary = out / "summary.json"
+    if summary.is_file():
+        return read_json(summary)["protocol"].get("arena") or "htree"
+    return khepera.ARENAS[0]
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1:
         raise SystemExit(__doc__)
     out = Path(argv[0])
     spec = sim.make_spec(capacity=32)
-    scs = scenario.family(scenario.TRAIN)
+    arena = _arena(out)
+    scs = scenario.family(scenario.TRAIN, arena=arena)
+    print(f"the four training scenarios of the {arena} arena, {STEPS} steps")
     world = sim.make_world(scs)
     files = {"Table 3 alone": apriori_path()}
     for c in ("plain", "apriori"):

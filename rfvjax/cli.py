@@ -162,13 +162,29 @@ def _rule_files(path: Path) -> list[Path]:
     return found
 
 
-def _trajectory_scenario(what: str):
-    """``--trajectory``: a scenario of the Khepera family by name, or a scenario file."""
+def _results_arena(path: Path):
+    """The arena a results folder's controllers were evolved in (its ``summary.json``), or None
+    for a rule file or a folder without a summary. A summary without the key predates the paper
+    arena: the H-tree."""
+    from rfvjax.jsonio import read_json
+
+    summary = path / "summary.json"
+    if not (path.is_dir() and summary.is_file()):
+        return None
+    d = read_json(summary)
+    protocol = d.get("protocol") if isinstance(d, dict) else None
+    if not isinstance(protocol, dict):
+        raise DataFileError(f"{summary}: no 'protocol' object (not an `rfvjax khepera` summary)")
+    return protocol.get("arena") or "htree"
+
+
+def _trajectory_scenario(what: str, arena: str):
+    """``--trajectory``: a scenario of the Khepera family of ``arena`` by name, or a scenario file."""
     from rfvjax.tasks.khepera import maze, scenario
 
     names = maze.TRAIN + maze.HELD_OUT
     if what in names:
-        return maze.family([what])[0]
+        return maze.family([what], arena=arena)[0]
     if Path(what).suffix.lower() == ".json" or Path(what).exists():
         return scenario.load(what)
     raise DataFileError(f"--trajectory {what!r}: neither a scenario of the Khepera family ({', '.join(sorted(names))}) "
@@ -194,6 +210,7 @@ def _rules(args) -> int:
     import numpy as np
 
     from rfvjax.controller import Controller, normalize_inputs
+    from rfvjax.experiments import khepera
     from rfvjax.tasks.khepera import sim, turns_taken
 
     khepera_shape = (5, 2, 1)  # [L, C, R, B, G] -> motors v1, v2, one internal unit (sim.make_spec)
@@ -206,13 +223,17 @@ def _rules(args) -> int:
     # a file's own bounds do not change what its rules do here. One capacity for all: one batch.
     sim_spec = sim.make_spec(capacity=max(spec.capacity for _, spec, _, _ in loaded))
     try:
-        sc = _trajectory_scenario(args.trajectory)
+        # A family name means the arena asked for, else the one the results folder's controllers
+        # were evolved in, else the experiment's default.
+        arena = args.arena or _results_arena(Path(args.file)) or _defaults(khepera.run)["arena"]
+        sc = _trajectory_scenario(args.trajectory, arena)
         world = sim.make_world([sc])
         ctrls = [rules.load(f, spec=sim_spec)[1] for f, _, _, _ in loaded]
     except (*BAD_FILE_ERRORS, ValueError) as e:  # ValueError: make_world refuses an arena MJX cannot serve
         return _fail("rules", e)
     pop = Controller(*(jnp.stack([jnp.asarray(getattr(c, k)) for c in ctrls]) for k in Controller._fields))
-    print(f"compiling and running {len(ctrls)} robot(s) on {sc.name or args.trajectory} for {args.steps} steps...",
+    where = f"{sc.name} ({arena} arena)" if args.trajectory == sc.name else sc.name or args.trajectory
+    print(f"compiling and running {len(ctrls)} robot(s) on {where} for {args.steps} steps...",
           file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     ev = sim.evaluate_jit(world, sim_spec, pop, sim.TaskConfig(steps=args.steps), record=True)
@@ -233,7 +254,7 @@ def _rules(args) -> int:
         want = ", ".join(sc.turns)
         took = ", ".join("not reached" if t is None else str(t) for t in turns_taken(sc, tr["pose"][i, :T, :2]))
         print(f"{f}:\n{describe.rule_text(spec, ctrl, names)}\n\n"
-              f"On {sc.name or args.trajectory}, {args.steps} steps: fitness {float(ev.fitness[i]):.4f}, {bump}; "
+              f"On {where}, {args.steps} steps: fitness {float(ev.fitness[i]):.4f}, {bump}; "
               f"turns taken: {took or 'none'} (wanted: {want}). Firing over the {stats['steps']} steps before "
               f"{'the bump' if bumped else 'the end'}:\n{describe.firing_table(stats)}"
               + ("\n" if i < len(loaded) - 1 else ""))
@@ -248,8 +269,7 @@ def _rules(args) -> int:
 
         fig, axes = plt.subplots(len(figs), 1, figsize=(9, 3.2 * len(figs)), squeeze=False)
         for ax, (f, stats) in zip(axes[:, 0], figs):
-            describe.plot_firing(stats, ax=ax, title=f"{Path(f).name} on {sc.name or args.trajectory}: "
-                                                     "membership of each rule")
+            describe.plot_firing(stats, ax=ax, title=f"{Path(f).name} on {where}: membership of each rule")
         fig.tight_layout()
         try:
             savefig(fig, Path(args.plot))
@@ -395,6 +415,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a Khepera scenario: a name of the family (LLL, LLR, ..., RRR) or a scenario file")
     _positive_option(ru, "--steps", kh_run["eval_steps"], "control steps of the trajectory, as in the experiment's "
                                                          "final evaluation")
+    ru.add_argument("--arena", choices=list(khepera.ARENAS),
+                    help="the arena of a scenario named in --trajectory (default: a results folder's own, from its "
+                         f"summary.json; else {kh_run['arena']}, the experiment's)")
     ru.add_argument("--plot", metavar="PNG", help="with --trajectory: a figure of each rule's membership over time")
     return ap
 

@@ -182,6 +182,19 @@ def test_trajectories_are_khepera_scenarios_only(tmp_path, rng, capsys):
     assert str(bad) in _one_line_error(capsys)
 
 
+def test_a_results_folder_names_its_arena(tmp_path, capsys):
+    assert cli._results_arena(apriori_path()) is None and cli._results_arena(tmp_path) is None
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps({"protocol": {"runs": 2}}))  # written before the paper arena
+    assert cli._results_arena(tmp_path) == "htree"
+    summary.write_text(json.dumps({"protocol": {"arena": "paper"}}))
+    assert cli._results_arena(tmp_path) == "paper"
+    summary.write_text("[]")
+    shutil.copy(apriori_path(), tmp_path / "best_apriori.json")
+    assert cli.main(["rules", str(tmp_path), "--trajectory", "LRR", "--steps", "5"]) == 1
+    assert "not an `rfvjax khepera` summary" in _one_line_error(capsys)
+
+
 @pytest.mark.slow
 def test_trajectory_end_to_end(tmp_path, rng, capsys):
     """A results folder's two controllers on LRR for 5 steps, with the figure (compiles MJX)."""
@@ -195,7 +208,7 @@ def test_trajectory_end_to_end(tmp_path, rng, capsys):
     assert cli.main(["rules", str(tmp_path), "--trajectory", "LRR", "--steps", "5", "--plot", str(png)]) == 0
     cap = capsys.readouterr()
     assert "compiling" in cap.err
-    assert cap.out.count("On LRR, 5 steps: fitness ") == 2 and cap.out.count("| rule | frozen |") == 2
+    assert cap.out.count("On LRR (paper arena), 5 steps: fitness ") == 2 and cap.out.count("| rule | frozen |") == 2
     tables = cap.out.split("| rule | frozen |")[1:]
     for table, n_rules in zip(tables, (10, 6)):
         shares = [float(s) for s in re.findall(r"^\| R\d+ \| (?:yes)? \| ([\d.]+)%", table, flags=re.M)]
