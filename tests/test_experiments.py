@@ -64,12 +64,14 @@ def test_table2_experiment_layout():
     s = {"protocol": {"runs": 3, "generations": 5}, "fitness_bound": {"mean": 0.8296},
          "conditions": {"plain": cond, "apriori": cond}}
     rows = khepera.table2([s]).splitlines()
-    assert rows[2] == "| RFV (paper) | 10 x 200 | 0.7728 | 0.8723 | 0.0686 | | | |"
-    assert rows[4] == "| **rfvjax RFV** | 3 x 5 | 0.2500 | 0.3000 | 0.0010 | 67% | 50% | 0.42 |"
+    assert 'variance | std (paper: its "variance") |' in rows[0]
+    assert rows[2] == "| RFV (paper) | 10 x 200 | 0.7728 | 0.8723 | | 0.0686 | | | |"
+    assert rows[4] == "| **rfvjax RFV** | 3 x 5 | 0.2500 | 0.3000 | 0.0010 | 0.0316 | 67% | 50% | 0.42 |"
     assert rows[5].startswith("| **rfvjax RFV + a-priori** |")
-    assert rows[6] == "| rfvjax RFV, each run's best re-evaluated alone | 3 x 5 | 0.2000 | 0.2900 | 0.0020 | | | |"
+    assert rows[6] == ("| rfvjax RFV, each run's best re-evaluated alone | 3 x 5 | 0.2000 | 0.2900 | 0.0020 | 0.0447 "
+                       "| | | |")
     assert rows[8] == ("| upper bound on this arena (full speed along the route, no proximity penalty) | | 0.8296 | "
-                       "0.8296 | | | | |")
+                       "0.8296 | | | | | |")
 
 
 SPEC = ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=4)
@@ -115,9 +117,9 @@ def test_protocol_table_puts_our_rows_next_to_the_papers(tmp_path):
                               "apriori": dict(cond, wall_time_s=60.0)}}
     (tmp_path / "summary.json").write_text(json.dumps(summary))
     rows = bk.protocol_table([tmp_path]).splitlines()
-    assert rows[2].startswith("| RFV (paper) | 10 x 200 | 0.7728 | 0.8723 | 0.0686 |")
-    assert rows[4] == "| rfvjax RFV | 10 x 200 | 0.2500 | 0.3000 | 0.0010 | 67% | 50% | 0.42 | 2.0 |"
+    assert rows[2].startswith("| RFV (paper) | 10 x 200 | 0.7728 | 0.8723 |  | 0.0686 |")
+    assert rows[4] == "| rfvjax RFV | 10 x 200 | 0.2500 | 0.3000 | 0.0010 | 0.0316 | 67% | 50% | 0.42 | 2.0 |"
     assert rows[5] == ("| rfvjax RFV, each run's best re-evaluated alone | 10 x 200 | 0.2000 | 0.2900 | 0.0020 "
-                       "|  |  |  |  |")
+                       "| 0.0447 |  |  |  |  |")
     assert rows[6].startswith("| rfvjax RFV + a-priori |") and rows[6].endswith("| 1.0 |")
     assert "| 0.8296 |" in rows[7]

@@ -100,6 +100,11 @@ def _analyse(scs, tr, held_out) -> dict:
             "semantics": semantics(np.concatenate(hs), np.concatenate(flags))}
 
 
+def _std(s) -> str:
+    # Summaries written before the std was recorded have the variance only.
+    return f"{s['std'] if 'std' in s else float(np.sqrt(s['var'])):.4f}"
+
+
 def table2(summaries, *, benchmark: bool = False) -> str:
     """Table 2 in Markdown (no trailing newline): the paper's rows, then each summary's (what
     :func:`run` returns, or a results folder's ``summary.json``), then the arena's upper bound.
@@ -110,12 +115,15 @@ def table2(summaries, *, benchmark: bool = False) -> str:
     sets finished folders side by side: each condition's row followed by its re-evaluated row
     (where the summary has one), with the wall time.
     """
-    head = ["runs x gens" if benchmark else "runs x generations", "mean fitness", "best", "variance"]
+    # The paper's "variance" column can only be a standard deviation (ten runs <= 0.8835 with mean
+    # 0.8510 allow a variance of at most ~0.0095, not 0.0255): it goes in the std column.
+    head = ["runs x gens" if benchmark else "runs x generations", "mean fitness", "best", "variance",
+            "std (paper: its \"variance\")"]
     what = ["held-out turns right{}best ctrl", "held-out turns right{}all runs", "corr(y1, lamp seen){}best ctrl"]
     what = [w.format(", ") if benchmark else w.format(" (") + ")" for w in what]
     wall = ["wall min"] if benchmark else []
     header = ["method" if benchmark else "condition", *head, *what, *wall]
-    rows = [[f"{k} (paper)", "10 x 200", f"{v['mean']:.4f}", f"{v['best']:.4f}", f"{v['var']:.4f}", "", "", ""]
+    rows = [[f"{k} (paper)", "10 x 200", f"{v['mean']:.4f}", f"{v['best']:.4f}", "", f"{v['var']:.4f}", "", "", ""]
             + [""] * len(wall) for k, v in PAPER_TABLE2.items()]
     bounds, arenas = set(), set()
     for s in summaries:
@@ -129,13 +137,13 @@ def table2(summaries, *, benchmark: bool = False) -> str:
             f, b = r["fitness"], r["best_controller"]
             name = f"rfvjax {CONDITIONS[cond]}" + (f" ({arena} arena)" if arena else "")
             ours.append([name if benchmark else f"**{name}**", rxg, f"{f['mean']:.4f}", f"{f['best']:.4f}",
-                         f"{f['var']:.4f}", f"{b['held_out_turns_correct']:.0%}",
+                         f"{f['var']:.4f}", _std(f), f"{b['held_out_turns_correct']:.0%}",
                          f"{r['held_out_turns_correct_mean']:.0%}", f"{b['semantics']:.2f}"]
                         + [f"{r['wall_time_s'] / 60:.1f}"] * len(wall))
             a = r.get("fitness_alone")
             alone.append(None if a is None else
                          [f"{name}, each run's best re-evaluated alone", rxg, f"{a['mean']:.4f}", f"{a['best']:.4f}",
-                          f"{a['var']:.4f}", "", "", ""] + [""] * len(wall))
+                          f"{a['var']:.4f}", _std(a), "", "", ""] + [""] * len(wall))
         if benchmark:  # each condition's row and its re-evaluation together
             rows += [row for pair in zip(ours, alone) for row in pair if row is not None]
         else:
@@ -143,11 +151,11 @@ def table2(summaries, *, benchmark: bool = False) -> str:
     bound = " / ".join(sorted(bounds))
     where = "this arena" if arenas <= {None} else "the " + " / ".join(sorted(a or "htree" for a in arenas)) + " arena"
     if benchmark:
-        rows.append([f"upper bound on {where} (`sim.fitness_bound`)", "", bound, "", "", "", "", "", ""])
+        rows.append([f"upper bound on {where} (`sim.fitness_bound`)", "", bound, "", "", "", "", "", "", ""])
     else:
         label = _BOUND_LABEL["htree"] if arenas <= {None} else "; ".join(_BOUND_LABEL[a or "htree"] for a in sorted(
             arenas, key=str))
-        rows.append([f"upper bound on {where} ({label})", "", bound, bound, "", "", "", ""])
+        rows.append([f"upper bound on {where} ({label})", "", bound, bound, "", "", "", "", ""])
     return markdown_table(header, rows, tight_blanks=not benchmark)
 
 
