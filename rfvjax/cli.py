@@ -95,15 +95,17 @@ def _scenarios(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     try:
-        scs = [scenario.load(f) for f in args.files] if args.files else scenario.family()
+        scs = [scenario.load(f) for f in args.files] if args.files else scenario.family(arena=args.arena)
         world = sim.make_world(scs)
     except (*BAD_FILE_ERRORS, ValueError) as e:  # ValueError: make_world refuses files that cannot share a world
         return _fail("scenarios", e)
-    print(f"{len(scs)} scenario(s); running the hand-written '{args.policy}' controller for {args.steps} steps; "
-          f"results go to {out.resolve()}")
+    # The hand-written controllers are tuned per arena: files take those of the arena asked for.
+    hand = policies.for_arena(args.arena)
+    print(f"{len(scs)} scenario(s); running the hand-written '{args.policy}' controller ({args.arena} arena's) for "
+          f"{args.steps} steps; results go to {out.resolve()}")
     config = sim.TaskConfig(steps=args.steps)
-    fit, bumped, tr = jax.tree.map(np.asarray, sim.run_policy_jit(world, getattr(policies, args.policy),
-                                                                  policies.MEMORY0, config))
+    fit, bumped, tr = jax.tree.map(np.asarray, sim.run_policy_jit(world, getattr(hand, args.policy), hand.MEMORY0,
+                                                                  config))
     print("| scenario | fitness | bumped | turns taken | expected |\n|---|---|---|---|---|")
     for e, sc in enumerate(scs):
         name = sc.name or f"scenario{e}"
@@ -126,7 +128,8 @@ def _khepera(args) -> int:
         khepera.run(args.out, runs=args.runs or protocol["runs"],
                     generations=args.generations or protocol["generations"], seed=args.seed, pop_size=args.pop_size,
                     chunk=args.chunk, apriori=args.apriori, conditions=args.conditions, steps=args.steps,
-                    eval_steps=args.eval_steps, resume=args.resume, progress=not args.no_progress)
+                    eval_steps=args.eval_steps, resume=args.resume, progress=not args.no_progress, arena=args.arena,
+                    out_of_hull=args.out_of_hull)
     except BAD_FILE_ERRORS as e:
         return _fail("khepera", e)
     return 0
@@ -141,7 +144,8 @@ def _plant(args) -> int:
         ft = FinetuneConfig(steps=args.ft_steps, learning_rate=args.ft_lr, top=args.ft_top, every=args.ft_every)
     try:
         plant.run(args.out, runs=args.runs, generations=args.generations, seed=args.seed, pop_size=args.pop_size,
-                  chunk=args.chunk, finetune=ft, resume=args.resume, progress=not args.no_progress)
+                  chunk=args.chunk, finetune=ft, resume=args.resume, progress=not args.no_progress,
+                  out_of_hull=args.out_of_hull)
     except BAD_FILE_ERRORS as e:
         return _fail("plant", e)
     return 0
@@ -340,6 +344,14 @@ def _positive_option(parser, flag: str, default, what: str = "", cast=int) -> No
                         help=f"{what} (default {default})" if what else f"default {default}")
 
 
+def _out_of_hull_option(parser) -> None:
+    from rfvjax.delaunay import DEFAULT_OUT_OF_HULL, OUT_OF_HULL
+
+    parser.add_argument("--out-of-hull", choices=list(OUT_OF_HULL), default=DEFAULT_OUT_OF_HULL,
+                        help="how memberships extend beyond the sites' convex hull (part of every controller; "
+                             f"default: {DEFAULT_OUT_OF_HULL})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``rfvjax`` argument parser; the experiments' defaults come from their ``run``."""
     import dataclasses
@@ -366,6 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     _positive_option(pl, "--chunk", pl_run["chunk"], "generations per compiled call")
     pl.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
     pl.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _out_of_hull_option(pl)
     ftd = {f.name: f.default for f in dataclasses.fields(FinetuneConfig)}
     ft = pl.add_argument_group("hybrid: Lamarckian fine-tuning of the consequents with Adam (beyond the paper)")
     ft.add_argument("--finetune", action="store_true", help="enable fine-tuning")
@@ -378,7 +391,11 @@ def build_parser() -> argparse.ArgumentParser:
                                     "top-down PNG of each, with the trajectory of a hand-written controller.")
     sc.add_argument("files", nargs="*", help="scenario files to check and plot (default: the generated family)")
     sc.add_argument("--out", default="results/scenarios", help="output folder (default: results/scenarios)")
-    sc.add_argument("--policy", default="light_memory", choices=["light_memory", "memoryless", "braitenberg"])
+    sc.add_argument("--policy", default="light_memory",
+                    choices=["light_memory", "memoryless", "braitenberg", "wrong_turn"])
+    sc.add_argument("--arena", choices=list(khepera.ARENAS), default=khepera.ARENAS[0],
+                    help=f"the generated family's arena, and whose hand-written controllers run "
+                         f"(default: {khepera.ARENAS[0]})")
     _positive_option(sc, "--steps", 500, "control steps")
     kh_run, red, full = _defaults(khepera.run), khepera.REDUCED, khepera.FULL
     kh = sub.add_parser("khepera", help="the paper's evolutionary-robotics experiment (Table 2)",
@@ -404,6 +421,10 @@ def build_parser() -> argparse.ArgumentParser:
     _positive_option(kh, "--chunk", kh_run["chunk"], "generations per compiled call")
     kh.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_*.npz")
     kh.add_argument("--no-progress", action="store_true", help="no progress bar")
+    kh.add_argument("--arena", choices=list(khepera.ARENAS), default=kh_run["arena"],
+                    help=f"paper: 19 cm corridors, arrival ends the trial; htree: the harder 12 cm H-tree "
+                         f"(default: {kh_run['arena']})")
+    _out_of_hull_option(kh)
     ru = sub.add_parser("rules", help="print a rule base as if-then text; with --trajectory, how much each rule fires",
                         description="Prints the rules of a rule file (or of the best controllers of an `rfvjax "
                                     "khepera` results folder) as if-then text with the input and output names. "

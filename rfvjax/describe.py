@@ -165,7 +165,7 @@ def firing(spec: ControllerSpec, ctrl: Controller, I) -> dict:
         raise ValueError(f"I must have shape (T, {n}) with T >= 1, got {I.shape}")
     active = np.asarray(ctrl.active, bool)
     sites = np.asarray(ctrl.sites)
-    mu = np.asarray(delaunay.membership(sites, active, I.astype(sites.dtype)), np.float64)
+    mu = np.asarray(delaunay.membership(sites, active, I.astype(sites.dtype), out_of_hull=spec.out_of_hull), np.float64)
     T, K = mu.shape
     top = np.bincount(np.argmax(mu, axis=1), minlength=K) / T
     return {"share": mu.mean(0), "top": top, "fires": (mu > FIRES).mean(0), "membership": mu, "active": active,

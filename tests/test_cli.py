@@ -73,7 +73,8 @@ def test_plant_resume_reports_a_truncated_checkpoint_in_one_line(plant_checkpoin
 
 @pytest.mark.slow
 @pytest.mark.parametrize("extra, what", [(["--chunk", "2"], "chunk=1"), (["--pop-size", "6"], "pop_size=5"),
-                                         (["--finetune", "--ft-top", "1"], "finetune=None")])
+                                         (["--finetune", "--ft-top", "1"], "finetune=None"),
+                                         (["--out-of-hull", "large-simplex"], "out_of_hull='least-virtual'")])
 def test_plant_resume_reports_a_checkpoint_of_another_configuration_in_one_line(plant_checkpoint, tmp_path, capsys,
                                                                                extra, what):
     err = _resume_fails(tmp_path, plant_checkpoint.read_bytes(), capsys, *extra)
@@ -168,7 +169,7 @@ def test_scenarios_command_writes_files_and_refuses_bad_ones(tmp_path, capsys):
     assert (tmp_path / "RRL.png").stat().st_size > 10_000
     assert S.load(tmp_path / "RRL.json").turns == ("right", "right", "left")
     bad = json.loads((tmp_path / "RRL.json").read_text())
-    bad["start"]["pos"] = [0.0, 0.06]
+    bad["start"]["pos"] = bad["walls"][0][:2]  # on a wall's end
     (tmp_path / "bad.json").write_text(json.dumps(bad))
     assert cli.main(["scenarios", str(tmp_path / "bad.json"), "--out", str(tmp_path / "b")]) == 1
     assert "inside or against walls" in capsys.readouterr().err
