@@ -74,7 +74,7 @@ import numpy as np
 from rfvjax.jsonio import DataFileError, atomic_write, read_json
 from rfvjax.jsonio import array as _array, int_ as _int, kind as _kind, number as _number, object_ as _object
 from rfvjax.controller import Controller, ControllerSpec
-from rfvjax.delaunay import DEFAULT_OUT_OF_HULL, OUT_OF_HULL
+from rfvjax.delaunay import LEGACY_OUT_OF_HULL, OUT_OF_HULL
 
 __all__ = ["FORMAT", "VERSION", "RuleFileError", "to_dict", "from_dict", "save", "load", "apriori_khepera_path"]
 
@@ -118,7 +118,7 @@ def _parse_checked(d: Any, spec: ControllerSpec | None):
         raise RuleFileError(f"description: expected a string, got {_kind(d['description'])}")
 
     s = _object(d["spec"], "spec", _SPEC_INTS + _SPEC_BOUNDS + (() if v1 else ("out_of_hull",)), _NAME_KEYS)
-    rule = DEFAULT_OUT_OF_HULL if v1 else s["out_of_hull"]
+    rule = LEGACY_OUT_OF_HULL if v1 else s["out_of_hull"]
     if rule not in OUT_OF_HULL:
         raise RuleFileError(f"spec.out_of_hull: expected one of {', '.join(map(repr, OUT_OF_HULL))}, got {rule!r}")
     dims = {k: _int(s[k], f"spec.{k}", 1 if k == "capacity" else 0) for k in _SPEC_INTS}

@@ -70,7 +70,8 @@ under vmap), :mod:`~rfvjax.delaunay.anchors` (cold queries), :mod:`~rfvjax.delau
 from rfvjax.delaunay.anchors import Anchors, build_anchors, solve_from_anchors
 from rfvjax.delaunay.api import membership, membership_info, membership_trajectory, outside_hull
 from rfvjax.delaunay.basis import refactor
-from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, OUT_OF_HULL, Info, LPState, SiteSet, build, check_out_of_hull
+from rfvjax.delaunay.lp import (DEFAULT_OUT_OF_HULL, LEGACY_OUT_OF_HULL, OUT_OF_HULL, Info, LPState, SiteSet, build,
+                               check_out_of_hull)
 from rfvjax.delaunay.readout import basic_weights, grouped, weights
 from rfvjax.delaunay.simplex import solve_dual, solve_dual_batch, solve_primal
 from rfvjax.delaunay.tracking import track
@@ -78,6 +79,7 @@ from rfvjax.delaunay.tracking import track
 __all__ = [
     "OUT_OF_HULL",
     "DEFAULT_OUT_OF_HULL",
+    "LEGACY_OUT_OF_HULL",
     "check_out_of_hull",
     "SiteSet",
     "LPState",

@@ -15,7 +15,8 @@ import numpy as np
 
 from rfvjax.ordered import fsum, vecmat
 
-__all__ = ["SiteSet", "LPState", "Info", "MAX_DUAL_PIVOTS", "OUT_OF_HULL", "DEFAULT_OUT_OF_HULL", "check_out_of_hull",
+__all__ = ["SiteSet", "LPState", "Info", "MAX_DUAL_PIVOTS", "OUT_OF_HULL", "DEFAULT_OUT_OF_HULL", "LEGACY_OUT_OF_HULL",
+           "check_out_of_hull",
            "tolerances", "build", "rhs"]
 
 # Bounding simplex {z >= -MARGIN, sum(z + MARGIN) <= n (1 + MARGIN) + MARGIN} around [0, 1]^n.
@@ -31,6 +32,8 @@ _MARGIN = 2.0
 # simplex's vertices, which carry no rule. Both renormalise the real-site weights.
 OUT_OF_HULL = ("least-virtual", "large-simplex")
 DEFAULT_OUT_OF_HULL = "least-virtual"
+# The only rule before it became a choice: what version 1 rule files and older checkpoints mean.
+LEGACY_OUT_OF_HULL = "least-virtual"
 
 
 def check_out_of_hull(rule) -> str:

@@ -197,7 +197,7 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
                   "out_of_hull": config.spec.out_of_hull}
         # Checkpoints written before the out-of-hull option existed used the one rule there was.
         carry, done, history, _ = ckpt.load(checkpoint, carry, expect=expect,
-                                            missing={"out_of_hull": delaunay.DEFAULT_OUT_OF_HULL})
+                                            missing={"out_of_hull": delaunay.LEGACY_OUT_OF_HULL})
         history = {k: list(np.moveaxis(v, -1, 0)) for k, v in history.items()}
     devices = _devices(runs, shard)
     carry = shard_runs(carry, devices)
