@@ -1,6 +1,7 @@
 """Membership throughput: rfvjax (jitted JAX) vs the SciPy path, side by side in one run.
 
-(a) cold: 10,000 queries of one site set (K=32, n=6);
+(a) cold: 10,000 queries of one site set (K=32, n=6), inside its hull, under the least-virtual rule
+(scipy's Delaunay(sites) is its oracle);
 (b) warm: 50 site sets x 2,000 sequential queries along a smooth random trajectory each.
 SciPy path: Delaunay build per site set + find_simplex + barycentric coordinates in NumPy.
 Compile time is reported apart; times are medians of repeats. Appends the table to
@@ -10,6 +11,7 @@ benchmarks/RESULTS.md unless --no-record.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import jax
@@ -52,7 +54,8 @@ def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0):
     dtype = jnp.float32
     s_j, a_j, x_j = jnp.asarray(sites, dtype), jnp.ones(K, bool), jnp.asarray(xq, dtype)
 
-    cold = jax.jit(membership)
+    # The least-virtual rule: scipy's Delaunay(sites) is its oracle, so the error column means something.
+    cold = jax.jit(functools.partial(membership, out_of_hull="least-virtual"))
     t0 = time.perf_counter()
     jax.block_until_ready(cold(s_j, a_j, x_j))
     cold_compile = time.perf_counter() - t0
@@ -64,7 +67,7 @@ def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0):
     xs = smooth_trajectories(rng, pop, T)
     p_j, xs_j = jnp.asarray(pop, dtype), jnp.asarray(xs, dtype)
     act = jnp.ones((P, K), bool)
-    warm = jax.jit(jax.vmap(lambda s, a, x: membership_trajectory(s, a, x)))
+    warm = jax.jit(jax.vmap(lambda s, a, x: membership_trajectory(s, a, x, out_of_hull="least-virtual")))
     t0 = time.perf_counter()
     mu_w, info = jax.block_until_ready(warm(p_j, act, xs_j))
     warm_compile = time.perf_counter() - t0

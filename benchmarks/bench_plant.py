@@ -62,7 +62,9 @@ def run(repeats=5, baseline_controllers=50):
 
     # NumPy/SciPy baseline, one controller at a time.
     s, c, a = population(rng, baseline_controllers)
-    t = median_time(lambda: [python_closed_loop(s[i], c[i], a[i], yr) for i in range(len(s))], max(1, repeats // 2))
+    big = spec.out_of_hull == "large-simplex"  # the baseline computes what rfvjax computes
+    t = median_time(lambda: [python_closed_loop(s[i], c[i], a[i], yr, large_simplex=big) for i in range(len(s))],
+                    max(1, repeats // 2))
     base = len(s) * plant.T / t
     rows.append(["NumPy/SciPy loop (1 core)", len(s), "-", f"{base:,.0f}", "1.00x"])
 

@@ -37,19 +37,29 @@ def scipy_membership_and_simplex(sites: np.ndarray, x: np.ndarray):
     return mu, s
 
 
-def python_closed_loop(sites, coeffs, active, yr, lo=-2.5, hi=2.5):
+def python_closed_loop(sites, coeffs, active, yr, lo=-2.5, hi=2.5, large_simplex: bool = False):
     """Plant + RFV controller (inputs [y_r(t+1), y_p(t)], one internal unit) in plain Python.
 
     Returns y_p(1) .. y_p(T). Memberships from scipy's Delaunay of the active sites; the query
-    must lie in their hull (scipy has no answer outside it). ``lo``, ``hi``: the normalisation
-    range of both plant inputs (the task's, restated here rather than imported).
+    must lie in their hull (scipy has no answer outside it). With ``large_simplex``, from the
+    Delaunay of the sites together with the large simplex of :func:`scipy_large_simplex_membership`
+    (the ``"large-simplex"`` rule), defined everywhere. ``lo``, ``hi``: the normalisation range of
+    both plant inputs (the task's, restated here rather than imported).
     """
     from scipy.spatial import Delaunay
 
     sites = np.asarray(sites, np.float64)[np.asarray(active, bool)]
     coeffs = np.asarray(coeffs, np.float64)[np.asarray(active, bool)]
-    tri = Delaunay(sites)
     n = sites.shape[1]
+    K = len(sites)
+    if large_simplex:
+        margin = 2.0
+        side = n * (1.0 + margin) + margin
+        v0 = -margin * np.ones(n)
+        tri = Delaunay(np.vstack([sites, v0, v0 + side * np.eye(n)]))
+        coeffs = np.concatenate([coeffs, np.zeros((n + 1,) + coeffs.shape[1:])])  # the vertices carry no rule
+    else:
+        tri = Delaunay(sites)
     yp, yp_prev, h = 0.0, 0.0, 0.0
     out = np.empty(len(yr))
     clip = lambda v: min(max(v, 0.0), 1.0)  # noqa: E731
@@ -62,6 +72,9 @@ def python_closed_loop(sites, coeffs, active, yr, lo=-2.5, hi=2.5):
         b = T[:n] @ (I - T[n])
         w = np.append(b, 1.0 - b.sum())
         rules = tri.simplices[s]
+        if large_simplex:
+            w = np.where(rules < K, np.maximum(w, 0.0), 0.0)
+            w = w / w.sum()
         O = w @ (coeffs[rules, :, 0] + coeffs[rules, :, 1:] @ I)
         u, h = float(O[0]), float(O[1])
         yp, yp_prev = yp * yp_prev * (yp + 2.5) / (1 + yp * yp + yp_prev * yp_prev) + u, yp

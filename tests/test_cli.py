@@ -74,7 +74,7 @@ def test_plant_resume_reports_a_truncated_checkpoint_in_one_line(plant_checkpoin
 @pytest.mark.slow
 @pytest.mark.parametrize("extra, what", [(["--chunk", "2"], "chunk=1"), (["--pop-size", "6"], "pop_size=5"),
                                          (["--finetune", "--ft-top", "1"], "finetune=None"),
-                                         (["--out-of-hull", "large-simplex"], "out_of_hull='least-virtual'")])
+                                         (["--out-of-hull", "least-virtual"], "out_of_hull='large-simplex'")])
 def test_plant_resume_reports_a_checkpoint_of_another_configuration_in_one_line(plant_checkpoint, tmp_path, capsys,
                                                                                extra, what):
     err = _resume_fails(tmp_path, plant_checkpoint.read_bytes(), capsys, *extra)

@@ -10,7 +10,9 @@ from rfvjax import controller as C
 from rfvjax import rules
 from rfvjax.tasks.khepera import apriori_path
 
-SPEC = C.ControllerSpec(n_inputs=2, n_outputs=1, n_internal=1, capacity=12, input_low=(-2.0, 0.0),
+# The reference loop below uses scipy's Delaunay of the sites: the least-virtual rule's oracle.
+SPEC = C.ControllerSpec(n_inputs=2, n_outputs=1, n_internal=1, capacity=12, out_of_hull="least-virtual",
+                        input_low=(-2.0, 0.0),
                         input_high=(2.0, 1.0))
 _rollout = jax.jit(lambda ctrl, xs, h0: C.rollout(SPEC, ctrl, xs, h0))
 
@@ -148,7 +150,7 @@ def test_table3_flag_latch_is_the_stated_tie_break(rule):
 
 
 def test_spec_validation():
-    with pytest.raises(ValueError, match="out_of_hull must be one of 'least-virtual', 'large-simplex'"):
+    with pytest.raises(ValueError, match="out_of_hull must be one of 'large-simplex', 'least-virtual'"):
         C.ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=4, out_of_hull="nearest")
     with pytest.raises(ValueError, match="input_low"):
         C.ControllerSpec(n_inputs=2, n_outputs=1, n_internal=0, capacity=4, input_low=(0.0,), input_high=(1.0, 1.0))

@@ -1,5 +1,6 @@
 """Membership against scipy.spatial.Delaunay, properties, degenerate sets, warm starts, API."""
 
+import functools
 import itertools
 import logging
 
@@ -53,7 +54,8 @@ def test_matches_scipy_delaunay(n, x64):
             x = _inside_queries(rng, sites, Q)
             ref, simplex = scipy_membership(sites, x)
             s, a = _padded(sites)
-            mu, info = _info(jnp.asarray(s, dt), jnp.asarray(a), jnp.asarray(x, dt))
+            # scipy's Delaunay(sites) is the oracle of the rule that keeps the sites' own triangulation.
+            mu, info = _info(jnp.asarray(s, dt), jnp.asarray(a), jnp.asarray(x, dt), out_of_hull="least-virtual")
             mu = np.asarray(mu, np.float64)
             assert bool(np.all(info.converged)), "iteration cap hit"
             assert np.all(mu[:, K:] == 0.0), "inactive sites must have membership exactly 0"
@@ -84,8 +86,9 @@ def test_large_simplex_rule_matches_scipy_with_the_bounding_vertices(n, x64):
             assert np.all(mu[:, K:] == 0.0)
             err = np.abs(mu[:, :K] - ref).max()
             assert err <= tol, f"K={K}: max error {err:.2e}"
-            # It is another function than the default rule's, inside the hull too.
-            lv = np.asarray(_info(jnp.asarray(s, dt), jnp.asarray(a), jnp.asarray(x, dt))[0], np.float64)
+            # It is another function than the other rule's, inside the hull too.
+            lv = _info(jnp.asarray(s, dt), jnp.asarray(a), jnp.asarray(x, dt), out_of_hull="least-virtual")[0]
+            lv = np.asarray(lv, np.float64)
             assert np.abs(lv - mu).max() > 0.1
 
 
@@ -109,7 +112,9 @@ def test_outside_hull_is_zero_exactly_inside_scipys_hull():
 
 # ---------------------------------------------------------------- properties (hypothesis)
 N_P, K_P, Q_P = 3, 12, 32
-_prop = jax.jit(membership_info)
+# The properties below hold for both rules but reproduction inside the hull, which is the
+# least-virtual rule's (the other one's simplices near the boundary use a bounding vertex).
+_prop = jax.jit(functools.partial(membership_info, out_of_hull="least-virtual"))
 
 sites_strategy = hnp.arrays(np.float64, (K_P, N_P), elements=st.floats(0, 1, width=32))
 

@@ -42,7 +42,8 @@ def _controller(rng, n_rules, dtype=jnp.float64):
 
 def _python_closed_loop(ctrl, yr):
     """The plant, the reference input and paper eqs. 2-5 step by step in plain Python/scipy."""
-    return python_closed_loop(*(np.asarray(a) for a in ctrl[:3]), np.asarray(yr))
+    return python_closed_loop(*(np.asarray(a) for a in ctrl[:3]), np.asarray(yr),
+                              large_simplex=SPEC.out_of_hull == "large-simplex")
 
 
 def test_reference_matches_the_paper_formula():

@@ -191,7 +191,7 @@ BAD = {
     "name count": (_set(["spec", "output_names"], ["a", "b"]), r"spec\.output_names: has 2 entries, expected 1"),
     "description type": (_set(["description"], 3), "description: expected a string"),
     "unknown out-of-hull rule": (_set(["spec", "out_of_hull"], "nearest"),
-                                 "spec.out_of_hull: expected one of 'least-virtual', 'large-simplex', got 'nearest'"),
+                                 "spec.out_of_hull: expected one of 'large-simplex', 'least-virtual', got 'nearest'"),
     "v2 without out-of-hull rule": (_delete(["spec", "out_of_hull"]), "spec: missing key 'out_of_hull'"),
     "v1 with out-of-hull rule": (_set(["version"], 1), "spec: unknown key 'out_of_hull'"),
 }
@@ -256,7 +256,7 @@ def test_out_of_hull_rule_is_stored_and_checked(tmp_path):
     assert rules.load(path)[0].out_of_hull == "large-simplex"
     # Rules made for one extension compute something else under the other: refused.
     with pytest.raises(RuleFileError, match="made for 'large-simplex' but the given spec has 'least-virtual'"):
-        rules.load(path, spec=ControllerSpec(2, 1, 1, 4))
+        rules.load(path, spec=ControllerSpec(2, 1, 1, 4, out_of_hull="least-virtual"))
 
 
 def test_version_1_files_load_with_the_least_virtual_rule(tmp_path):

@@ -24,15 +24,19 @@ sites are active:
 * **The out-of-hull rule** is a choice (:data:`OUT_OF_HULL`, a :class:`rfvjax.controller.ControllerSpec` field
   stored in rule files). The paper says only that "a very large triangle containing all points
   in the domain is defined in such a way that there are no open Voronoi regions".
-  ``"least-virtual"`` (above; the default) keeps the sites' own triangulation inside the hull,
-  so scipy's ``Delaunay(sites)`` is its oracle there. ``"large-simplex"`` is that sentence taken
-  literally: the sites are triangulated *together with* the bounding simplex's n + 1 vertices
+  ``"least-virtual"`` (above) keeps the sites' own triangulation inside the hull,
+  so scipy's ``Delaunay(sites)`` is its oracle there. ``"large-simplex"`` (the default) is that
+  sentence taken literally: the sites are triangulated *together with* the bounding simplex's n + 1 vertices
   (lifted like sites: no first cost level), which carry no rule, and the real-site weights are
   renormalised. Its oracle is scipy's ``Delaunay`` of the sites plus those vertices
   (:func:`rfvjax.testing.scipy_large_simplex_membership`), on the whole cube; the sites' own
   Delaunay triangulation no longer applies near the hull's boundary, inside it too, because a
   flat boundary simplex whose circumsphere holds a bounding vertex is replaced. Both rules are
-  continuous partitions of unity that give 1 at a site and 0 at the other sites.
+  continuous partitions of unity that give 1 at a site and 0 at the other sites. The default was
+  chosen by measurement (``benchmarks/out_of_hull_study.py``): on reduced protocols it gave
+  better plant controllers (mean RMS 0.091 against 0.133 over 10 runs, Mann-Whitney p = 0.03)
+  and better plain Khepera controllers (best 0.40 against 0.29 over 2 runs), and the same
+  Table 3 behaviour.
 * Degenerate site sets are normal here (a-priori rules on unit-cube corners are co-spherical), so
   the lifting gets a *symbolic* perturbation: a third cost level ``q(p) = p^T Q p`` with a fixed
   generic ``Q``, consulted only where the lifted costs tie within tolerance. It depends only on a

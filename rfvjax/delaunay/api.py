@@ -89,7 +89,7 @@ def membership(sites, active, x, *, chunk: int = 1024, out_of_hull: str = DEFAUL
       x: (..., n) queries. Coordinates are clipped to the unit cube first.
       chunk: queries solved together per step of ``lax.map`` for large batches.
       out_of_hull: how memberships extend beyond the active sites' convex hull, one of
-        ``"least-virtual"`` (the default) and ``"large-simplex"`` (see below).
+        ``"large-simplex"`` (the default) and ``"least-virtual"`` (see below).
 
     Returns:
       (..., K) memberships: non-negative, summing to 1, 1 at a site's own position.

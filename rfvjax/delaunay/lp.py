@@ -26,12 +26,13 @@ _MARGIN = 2.0
 
 
 # How memberships are extended outside the convex hull of the active sites (see rfvjax.delaunay):
-# "least-virtual" minimises the weight on the bounding simplex's virtual vertices first (inside
-# the hull: exactly the sites' own Delaunay triangulation); "large-simplex" is the paper's
-# literal construction, the Delaunay triangulation of the sites together with the bounding
-# simplex's vertices, which carry no rule. Both renormalise the real-site weights.
-OUT_OF_HULL = ("least-virtual", "large-simplex")
-DEFAULT_OUT_OF_HULL = "least-virtual"
+# "large-simplex" is the paper's literal construction, the Delaunay triangulation of the sites
+# together with the bounding simplex's vertices, which carry no rule; "least-virtual" minimises
+# the weight on those vertices first (inside the hull: exactly the sites' own Delaunay
+# triangulation). Both renormalise the real-site weights. The default is chosen by the study in
+# benchmarks/out_of_hull_study.py (benchmarks/RESULTS.md): better plant and Khepera controllers.
+OUT_OF_HULL = ("large-simplex", "least-virtual")
+DEFAULT_OUT_OF_HULL = "large-simplex"
 # The only rule before it became a choice: what version 1 rule files and older checkpoints mean.
 LEGACY_OUT_OF_HULL = "least-virtual"
 
