@@ -89,19 +89,23 @@ def _walls_from_cells(cells) -> list:
     return sorted(walls)
 
 
-@functools.cache
-def _family_dicts() -> dict:
-    cells = _tree_cells()
-    walls = [[v * CELL for v in w] for w in _walls_from_cells(cells)]
-    # Extend each wall by half its thickness at both ends so that corners close.
-    th = 0.01
+def _walls_and_bounds(cells, cell: float, thickness: float):
+    """Walls (metres) around the open ``cells`` of pitch ``cell``, each extended by half its
+    thickness at both ends so that corners close, and the bounds: the cells plus one all round."""
     ext = []
-    for x0, y0, x1, y1 in walls:
-        dx, dy = np.sign(x1 - x0) * th / 2, np.sign(y1 - y0) * th / 2
+    for x0, y0, x1, y1 in ([v * cell for v in w] for w in _walls_from_cells(cells)):
+        dx, dy = np.sign(x1 - x0) * thickness / 2, np.sign(y1 - y0) * thickness / 2
         ext.append([round(x0 - dx, 6), round(y0 - dy, 6), round(x1 + dx, 6), round(y1 + dy, 6)])
     xs = [c[0] for c in cells]
     ys = [c[1] for c in cells]
-    bounds = [(min(xs) - 1) * CELL, (min(ys) - 1) * CELL, (max(xs) + 1) * CELL, (max(ys) + 1) * CELL]
+    return ext, [(min(xs) - 1) * cell, (min(ys) - 1) * cell, (max(xs) + 1) * cell, (max(ys) + 1) * cell]
+
+
+@functools.cache
+def _family_dicts() -> dict:
+    cells = _tree_cells()
+    th = 0.01
+    ext, bounds = _walls_and_bounds(cells, CELL, th)
     out = {}
     for signals in itertools.product((True, False), repeat=3):
         name = "".join("L" if s else "R" for s in signals)

@@ -67,7 +67,7 @@ import json
 import numpy as np
 
 from rfvjax.tasks.khepera import robot
-from rfvjax.tasks.khepera.maze import _rot, _tree_cells, _walls_from_cells
+from rfvjax.tasks.khepera.maze import _rot, _tree_cells, _walls_and_bounds
 from rfvjax.tasks.khepera.scenario import FORMAT, Scenario, from_dict
 
 __all__ = ["CELL", "WALL", "STEM", "LEVELS", "START_BEFORE", "LAMP_BEFORE", "LAMP_SIDE", "TARGET_RADIUS", "NORMALISER",
@@ -86,15 +86,7 @@ ROBOT = robot.KHEPERA
 
 @functools.cache
 def _family_dicts() -> dict:
-    cells = _tree_cells(STEM, LEVELS)
-    walls = [[v * CELL for v in w] for w in _walls_from_cells(cells)]
-    ext = []
-    for x0, y0, x1, y1 in walls:  # each wall extended by half its thickness so that corners close
-        dx, dy = np.sign(x1 - x0) * WALL / 2, np.sign(y1 - y0) * WALL / 2
-        ext.append([round(x0 - dx, 6), round(y0 - dy, 6), round(x1 + dx, 6), round(y1 + dy, 6)])
-    xs = [c[0] for c in cells]
-    ys = [c[1] for c in cells]
-    bounds = [(min(xs) - 1) * CELL, (min(ys) - 1) * CELL, (max(xs) + 1) * CELL, (max(ys) + 1) * CELL]
+    ext, bounds = _walls_and_bounds(_tree_cells(STEM, LEVELS), CELL, WALL)
     out = {}
     seg = [STEM, *LEVELS]
     for signals in itertools.product((True, False), repeat=3):
