@@ -101,6 +101,21 @@ def _walls_and_bounds(cells, cell: float, thickness: float):
     return ext, [(min(xs) - 1) * cell, (min(ys) - 1) * cell, (max(xs) + 1) * cell, (max(ys) + 1) * cell]
 
 
+def _route(signals, seg, cell: float, lamp_before, lamp_side: float):
+    """Lamps, intersections and target (file-dict entries, metres) along the turns ``signals``
+    of an H-tree whose corridors are ``seg`` cells long: lamp ``i`` sits ``lamp_before(i)`` before
+    junction ``i``, ``lamp_side`` from the centre line of its corridor's left-hand wall."""
+    j, h = np.zeros(2), np.array([0.0, 1.0])  # junction (metres) and heading into it
+    lamps, inter = [], []
+    for level, on in enumerate(signals):
+        pos = j - h * lamp_before(level) + np.array(_rot(h, True)) * (cell / 2 - lamp_side)
+        lamps.append({"pos": [round(float(v), 6) for v in pos], "on": on})
+        inter.append({"pos": [round(float(v), 6) for v in j], "turn": "left" if on else "right"})
+        h = np.array(_rot(h, on), float)
+        j = j + h * seg[level + 1] * cell
+    return lamps, inter, [round(float(v), 6) for v in j]
+
+
 @functools.cache
 def _family_dicts() -> dict:
     cells = _tree_cells()
@@ -109,17 +124,9 @@ def _family_dicts() -> dict:
     out = {}
     for signals in itertools.product((True, False), repeat=3):
         name = "".join("L" if s else "R" for s in signals)
-        j, h = np.zeros(2), np.array([0.0, 1.0])  # junction (metres) and heading into it
         seg = [_STEM, *_LEVELS]
-        lamps, inter = [], []
-        for level, on in enumerate(signals):
-            # Halfway along the corridor into this junction, 1.5 cm from its left-hand wall.
-            pos = j - h * seg[level] / 2 * CELL + np.array(_rot(h, True)) * (CELL / 2 - 0.015)
-            lamps.append({"pos": [round(float(v), 6) for v in pos], "on": on})
-            inter.append({"pos": [round(float(v), 6) for v in j], "turn": "left" if on else "right"})
-            h = np.array(_rot(h, on), float)
-            j = j + h * seg[level + 1] * CELL
-        target = [round(float(v), 6) for v in j]
+        # Halfway along the corridor into each junction, 1.5 cm from its left-hand wall.
+        lamps, inter, target = _route(signals, seg, CELL, lambda level: seg[level] / 2 * CELL, 0.015)
         out[name] = {
             "format": FORMAT, "version": 1, "name": name,
             "description": (f"H-tree maze, lamps {'/'.join('on' if s else 'off' for s in signals)}: turns "

@@ -64,10 +64,9 @@ import functools
 import itertools
 import json
 
-import numpy as np
 
 from rfvjax.tasks.khepera import robot
-from rfvjax.tasks.khepera.maze import _rot, _tree_cells, _walls_and_bounds
+from rfvjax.tasks.khepera.maze import _route, _tree_cells, _walls_and_bounds
 from rfvjax.tasks.khepera.scenario import FORMAT, Scenario, from_dict
 
 __all__ = ["CELL", "WALL", "STEM", "LEVELS", "START_BEFORE", "LAMP_BEFORE", "LAMP_SIDE", "TARGET_RADIUS", "NORMALISER",
@@ -91,14 +90,7 @@ def _family_dicts() -> dict:
     seg = [STEM, *LEVELS]
     for signals in itertools.product((True, False), repeat=3):
         name = "".join("L" if s else "R" for s in signals)
-        j, h = np.zeros(2), np.array([0.0, 1.0])  # junction (metres) and heading into it
-        lamps, inter = [], []
-        for level, on in enumerate(signals):
-            pos = j - h * LAMP_BEFORE + np.array(_rot(h, True)) * (CELL / 2 - LAMP_SIDE)
-            lamps.append({"pos": [round(float(v), 6) for v in pos], "on": on})
-            inter.append({"pos": [round(float(v), 6) for v in j], "turn": "left" if on else "right"})
-            h = np.array(_rot(h, on), float)
-            j = j + h * seg[level + 1] * CELL
+        lamps, inter, target = _route(signals, seg, CELL, lambda level: LAMP_BEFORE, LAMP_SIDE)
         out[name] = {
             "format": FORMAT, "version": 2, "name": name,
             "description": (f"paper arena, lamps {'/'.join('on' if s else 'off' for s in signals)}: turns "
@@ -106,7 +98,7 @@ def _family_dicts() -> dict:
             "bounds": [round(b, 6) for b in bounds], "wall_thickness": WALL, "walls": ext,
             "lamps": lamps,
             "start": {"pos": [0.0, -START_BEFORE], "heading": 90.0},
-            "target": [round(float(v), 6) for v in j], "intersections": inter,
+            "target": target, "intersections": inter,
             "robot": {"max_speed": ROBOT.max_speed, "ir_curve": ROBOT.ir_curve, "ir_range": ROBOT.ir_range,
                       "ir_full": ROBOT.ir_full},
             "target_radius": TARGET_RADIUS, "normaliser": NORMALISER,
