@@ -94,6 +94,53 @@ def test_large_simplex_rule_matches_scipy_with_the_bounding_vertices(n, x64):
         assert max(differ) > 0.1
 
 
+
+@_SLOW  # four compilations
+def test_public_membership_honours_the_out_of_hull_rule():
+    # Queries over the whole cube, most of them outside the sites' hull, where the rules differ.
+    rng = np.random.default_rng(7)
+    sites = jnp.asarray(rng.uniform(0.3, 0.7, (8, 3)), jnp.float32)
+    act = jnp.ones(8, bool)
+    x = jnp.asarray(rng.random((256, 3)), jnp.float32)
+    got = {r: np.asarray(membership(sites, act, x, out_of_hull=r)) for r in delaunay.OUT_OF_HULL}
+    for r in delaunay.OUT_OF_HULL:
+        np.testing.assert_array_equal(got[r], np.asarray(_info(sites, act, x, out_of_hull=r)[0]))
+    assert np.abs(got["large-simplex"] - got["least-virtual"]).max() > 0.5
+
+
+@_SLOW
+@pytest.mark.parametrize("rule", ["large-simplex", "least-virtual"])
+def test_memberships_are_differentiable_in_the_sites(rule):
+    """jax.grad in the site coordinates against central differences (float64), at a query a
+    hair from a simplex facet, an interior one and one outside the hull; inactive sites get 0."""
+    rng = np.random.default_rng(8)
+    K, n = 12, 3
+    with jax.enable_x64(True):
+        sites = jnp.asarray(rng.uniform(0.15, 0.85, (K, n)))
+        act = jnp.asarray(np.arange(K) < 10)
+        X = jnp.asarray(rng.random((4000, n)))
+        mu = np.asarray(membership(sites, act, X, out_of_hull=rule))
+        smallest = np.where(mu > 0, mu, 2.0).min(axis=1)  # the query's distance to its simplex's boundary
+        near = int(np.argmin(smallest))
+        assert smallest[near] < 1e-3
+        inner = int(np.argmax(np.where(np.asarray(delaunay.outside_hull(sites, act, X)) == 0, smallest, 0)))
+        outside = jnp.asarray([0.02, 0.97, 0.05])
+        assert float(delaunay.outside_hull(sites, act, outside)) > 0
+        c = jnp.asarray(rng.normal(size=K))
+        f = jax.jit(lambda s, x: jnp.dot(c, membership(s, act, x, out_of_hull=rule)))
+        grad = jax.jit(jax.grad(f))
+        eps = 1e-7  # far below the near query's distance to its facet: no difference crosses it
+        for x in (X[near], X[inner], outside):
+            g = np.asarray(grad(sites, x))
+            fd = np.zeros_like(g)
+            for k in range(K):
+                for j in range(n):
+                    d = jnp.zeros_like(sites).at[k, j].set(eps)
+                    fd[k, j] = (f(sites + d, x) - f(sites - d, x)) / (2 * eps)
+            assert np.abs(g).max() > 0.05  # a gradient worth checking
+            np.testing.assert_allclose(g, fd, rtol=0, atol=1e-7 * max(1.0, np.abs(g).max()))
+            assert np.all(g[10:] == 0.0)
+
 def test_outside_hull_is_zero_exactly_inside_scipys_hull():
     from scipy.spatial import Delaunay
 

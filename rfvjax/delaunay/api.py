@@ -111,7 +111,7 @@ def membership(sites, active, x, *, chunk: int = 1024, out_of_hull: str = DEFAUL
       >>> float(mu.sum())
       1.0
     """
-    return membership_info(sites, active, x, chunk=chunk)[0]
+    return membership_info(sites, active, x, chunk=chunk, out_of_hull=out_of_hull)[0]
 
 
 def _check(sites, active, x):
