@@ -141,7 +141,8 @@ def _plant(args) -> int:
 
     ft = None
     if args.finetune:
-        ft = FinetuneConfig(steps=args.ft_steps, learning_rate=args.ft_lr, top=args.ft_top, every=args.ft_every)
+        ft = FinetuneConfig(steps=args.ft_steps, learning_rate=args.ft_lr, top=args.ft_top, every=args.ft_every,
+                            sites=args.ft_sites, site_learning_rate=args.ft_site_lr)
     try:
         plant.run(args.out, runs=args.runs, generations=args.generations, seed=args.seed, pop_size=args.pop_size,
                   chunk=args.chunk, finetune=ft, resume=args.resume, progress=not args.no_progress,
@@ -380,12 +381,15 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--no-progress", action="store_true", help="no progress bar")
     _out_of_hull_option(pl)
     ftd = {f.name: f.default for f in dataclasses.fields(FinetuneConfig)}
-    ft = pl.add_argument_group("hybrid: Lamarckian fine-tuning of the consequents with Adam (beyond the paper)")
-    ft.add_argument("--finetune", action="store_true", help="enable fine-tuning")
+    ft = pl.add_argument_group("hybrid: Lamarckian fine-tuning with Adam (beyond the paper)")
+    ft.add_argument("--finetune", action="store_true", help="enable fine-tuning (of the consequents)")
+    ft.add_argument("--ft-sites", action="store_true", help="with --finetune: move the sites too")
     _positive_option(ft, "--ft-every", ftd["every"], "generations between")
     _positive_option(ft, "--ft-steps", ftd["steps"], "Adam steps")
     _positive_option(ft, "--ft-top", ftd["top"], "individuals per run")
     _positive_option(ft, "--ft-lr", ftd["learning_rate"], "learning rate", cast=float)
+    _positive_option(ft, "--ft-site-lr", ftd["site_learning_rate"], "learning rate of the sites (unit cube)",
+                     cast=float)
     sc = sub.add_parser("scenarios", help="write the Khepera scenario family and plot a hand-written controller in it",
                         description="Writes the eight Khepera scenarios as JSON files (or loads yours) and a "
                                     "top-down PNG of each, with the trajectory of a hand-written controller.")
@@ -462,6 +466,8 @@ def main(argv=None) -> int:
             ap.error("--pop-size must be >= 2")
         if args.ft_top > args.pop_size:
             ap.error("--ft-top cannot exceed --pop-size")
+        if args.ft_sites and not args.finetune:
+            ap.error("--ft-sites needs --finetune")
         _use_all_cores()
         return _plant(args)
     if args.command == "rules":

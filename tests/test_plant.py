@@ -121,24 +121,82 @@ def test_finetune_gradient_matches_finite_differences_and_never_worsens():
                                    np.asarray(f1).reshape(-1), rtol=1e-9)
 
 
+
+@pytest.mark.slow
+def test_closed_loop_gradient_in_the_sites_and_finetuning_them():
+    """The closed-loop RMS is differentiable in the sites (against central differences, float64),
+    and fine-tuning sites with consequents improves the best, keeps frozen and inactive rules
+    bit-identical and every site in the unit cube."""
+    rng = np.random.default_rng(3)
+    with jax.enable_x64(True):
+        yr = jnp.asarray(plant.reference(dtype=np.float64)[:80])
+        fit = plant.population_rms(SPEC, yr)
+        pop = jax.tree.map(lambda *a: jnp.stack(a), *[_controller(rng, n) for n in (16, 17, 18, 19)])
+        pop = pop._replace(frozen=pop.frozen.at[:, :2].set(True))
+        base = pop.sites[0]
+        one = lambda s: fit(jax.tree.map(lambda a: a[:1], pop)._replace(sites=s[None]))[0]  # noqa: E731
+        g = jax.grad(one)(base)
+        eps = 1e-6
+        # The random interior sites in every direction, and face sites along their face: a face
+        # site moved off its face changes which simplex the clipped queries on that face are in
+        # (a kink of the loss, where one-sided derivatives differ).
+        checked = [(k, j) for k in (14, 15) for j in range(3)] + [(8, 1), (10, 0), (13, 1)]
+        for k, j in checked:
+            d = jnp.zeros_like(base).at[k, j].set(eps)
+            fd = (one(base + d) - one(base - d)) / (2 * eps)
+            assert float(g[k, j]) == pytest.approx(float(fd), rel=1e-4, abs=1e-8), (k, j)
+        assert float(jnp.abs(g[14:16]).max()) > 1e-3
+        assert np.all(np.asarray(g[16:]) == 0.0)  # inactive slots
+
+        f0 = fit(pop).reshape(2, 2)
+        pops = jax.tree.map(lambda a: a.reshape((2, 2) + a.shape[1:]), pop)
+        cfg = FinetuneConfig(steps=15, learning_rate=0.02, top=1, sites=True, site_learning_rate=0.005)
+        new, f1, gain = jax.jit(lambda p, f: finetune(fit, p, f, cfg))(pops, f0)
+        best = jnp.argmin(f0, axis=1)
+        moved = 0.0
+        for r in range(2):
+            i = int(best[r])
+            assert float(f1[r, i]) < float(f0[r, i])
+            assert float(gain[r]) == pytest.approx(float(f0[r, i] - f1[r, i]), rel=1e-9)
+            for a in ("sites", "coeffs"):
+                old, nw = np.asarray(getattr(pops, a)[r]), np.asarray(getattr(new, a)[r])
+                np.testing.assert_array_equal(nw[1 - i], old[1 - i])  # top=1: the other is untouched
+                np.testing.assert_array_equal(nw[i, :2], old[i, :2])  # frozen
+                np.testing.assert_array_equal(nw[i][~np.asarray(pops.active[r, i])],
+                                              old[i][~np.asarray(pops.active[r, i])])  # inactive
+            moved = max(moved, float(np.abs(np.asarray(new.sites[r, i]) - np.asarray(pops.sites[r, i])).max()))
+        assert moved > 1e-3  # the sites did move
+        assert float(new.sites.min()) >= 0.0 and float(new.sites.max()) <= 1.0
+        np.testing.assert_allclose(np.asarray(fit(jax.tree.map(lambda a: a.reshape((4,) + a.shape[2:]), new))),
+                                   np.asarray(f1).reshape(-1), rtol=1e-9)
+
 @pytest.mark.slow
 def test_cli_tiny_protocol_writes_every_file_and_improves(tmp_path, capsys):
     out = tmp_path / "plant"
     argv = ["plant", "--runs", "2", "--generations", "6", "--chunk", "3", "--pop-size", "8", "--out", str(out),
-            "--finetune", "--ft-every", "3", "--ft-steps", "3", "--ft-top", "2", "--no-progress"]
+            "--finetune", "--ft-sites", "--ft-every", "3", "--ft-steps", "3", "--ft-top", "2", "--no-progress"]
     assert cli.main(argv) == 0
     for name in ("summary.json", "table.md", "best_rules.json", "rms_curves.png", "tracking.png", "checkpoint.npz"):
         assert (out / name).stat().st_size > 0, name
     assert not list(out.glob("*.tmp*"))
     s = json.loads((out / "summary.json").read_text())
     assert s["protocol"]["runs"] == 2 and s["finetune"]["every"] == 3 and len(s["rms_per_run"]) == 2
+    assert s["finetune"]["sites"] and s["method"] == "rfvjax GA + fine-tuning (sites)"
     assert s["rms"]["best"] < s["rms_generation0"]["best"]  # evolution + fine-tuning improved on generation 0
     assert s["best_rms_recomputed"] == s["rms"]["best"] and s["best_rms_recomputed_identical"]  # batch-invariant
     table = (out / "table.md").read_text()
-    assert "RFV (paper)" in table and "0.0775" in table and "rfvjax GA + fine-tuning" in table
+    assert "RFV (paper)" in table and "0.0775" in table and "rfvjax GA + fine-tuning (sites)" in table
     spec, ctrl = rules.load(out / "best_rules.json")
     assert spec == plant.make_spec() and int(ctrl.active.sum()) == s["best_rules"]
     assert "best controller" in capsys.readouterr().out
+
+
+def test_finetune_checkpoint_settings_name_the_site_options_only_when_sites_move():
+    # Checkpoints written before the site options existed (consequents only) still resume.
+    assert set(FinetuneConfig().meta()) == {"steps", "learning_rate", "top", "every", "clip"}
+    assert FinetuneConfig(sites=True).meta()["site_learning_rate"] == 0.002
+    with pytest.raises(ValueError, match="site_learning_rate"):
+        FinetuneConfig(site_learning_rate=0.0)
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -147,6 +205,8 @@ def test_cli_tiny_protocol_writes_every_file_and_improves(tmp_path, capsys):
     (["--pop-size", "1"], "--pop-size must be >= 2"),
     (["--ft-lr", "0"], "--ft-lr must be > 0"),
     (["--pop-size", "4", "--ft-top", "5"], "--ft-top cannot exceed --pop-size"),
+    (["--ft-sites"], "--ft-sites needs --finetune"),
+    (["--finetune", "--ft-sites", "--ft-site-lr", "0"], "--ft-site-lr must be > 0"),
 ])
 def test_cli_refuses_bad_arguments(argv, message, capsys):
     with pytest.raises(SystemExit) as e:

@@ -3,7 +3,6 @@ progress between chunks and atomic checkpoints at chunk boundaries (bit-identica
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from pathlib import Path
 from collections.abc import Callable
@@ -164,9 +163,9 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
       checkpoint: file written atomically after every chunk; with ``resume`` an existing one is
         continued, bit-identically to an uninterrupted run with the same arguments.
       shard: shard the runs axis over the devices when there are several.
-      finetune: Lamarckian gradient fine-tuning of the best consequents (see
+      finetune: Lamarckian gradient fine-tuning of the best consequents, optionally sites (see
         :mod:`rfvjax.evolution.finetune`) every ``finetune.every`` generations and after the
-        last; ``fitness_fn`` must then be differentiable in the coefficients. The history
+        last; ``fitness_fn`` must then be differentiable in what moves. The history
         gets ``finetune_gain``: the per-run improvement of the best fitness, at the generations
         where it ran (0 elsewhere).
 
@@ -189,7 +188,7 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         bparams = jax.tree.map(lambda a: jnp.broadcast_to(a, (runs,) + a.shape), params)
         carry = (states, bparams, jax.random.split(k_run, runs))
     done, history = 0, {}
-    ft_meta = None if finetune is None else dataclasses.asdict(finetune)
+    ft_meta = None if finetune is None else finetune.meta()
     meta = {"generations": generations, "runs": runs, "chunk": chunk, "pop_size": config.pop_size, "finetune": ft_meta,
             "out_of_hull": config.spec.out_of_hull}
     if checkpoint is not None and resume and Path(checkpoint).exists():

@@ -64,8 +64,9 @@ def table1(summaries, *, benchmark: bool = False) -> str:
                  f"{r['worst']:.4f}"]
         if benchmark:
             ft = s["finetune"]
+            sites = f", site lr {ft['site_learning_rate']}" if ft and ft.get("sites") else ""
             label = s["method"] + (f" (every {ft['every']}, {ft['steps']} Adam steps, top {ft['top']}, "
-                                   f"lr {ft['learning_rate']})" if ft else "")
+                                   f"lr {ft['learning_rate']}{sites})" if ft else "")
             rows.append([label, *cells, f"{s['best_rms_held_out']:.4f}", f"{s['wall_time_s'] / 60:.1f}"])
         else:
             rows.append([f"**{s['method']}**", *cells, f"{r['std']:.4f}"])
@@ -102,7 +103,7 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
     spec = plant.make_spec() if out_of_hull is None else plant.make_spec(out_of_hull=out_of_hull)
     config = GAConfig(spec, pop_size=pop_size, init_rules=(plant.MIN_RULES, 12))
     fitness = plant.paper_fitness(spec)
-    label = "rfvjax GA" + (" + fine-tuning" if finetune is not None else "")
+    label = "rfvjax GA" + ("" if finetune is None else " + fine-tuning" + (" (sites)" if finetune.sites else ""))
     print(f"{label}: {runs} runs x {generations} generations, population {pop_size}, on "
           f"{len(jax.devices())} {jax.devices()[0].platform} device(s); results go to {out.resolve()}")
     state, hist, wall, compile_s = _protocol(out, fitness, config, seed=seed, runs=runs, generations=generations,
