@@ -153,6 +153,31 @@ def test_ga_grows_rules_when_needed():
     assert int(state.best.active.sum()) > 3 and hist["rules_mean"][-1] > 3.5
 
 
+
+def test_diversity_metrics_match_a_python_loop():
+    from rfvjax.evolution.ga import diversity
+
+    rng = np.random.default_rng(11)
+    P, K, n = 6, 7, 3
+    sites = rng.random((P, K, n)).astype(np.float32)
+    active = rng.random((P, K)) < 0.7
+    active[:, 0] = True
+    fitness = rng.random(P).astype(np.float32)
+    fitness[2] = np.inf  # an overflowed rollout is left out of the spread
+    best = 4
+    pop = Controller(jnp.asarray(sites), jnp.zeros((P, K, 1, n + 1)), jnp.asarray(active), jnp.zeros((P, K), bool))
+    got = {k: float(v) for k, v in diversity(pop, jnp.asarray(fitness), jnp.asarray(best)).items()}
+    counts = active.sum(1)
+    per = [np.mean([min(np.linalg.norm(sites[i, a] - sites[best, b]) for b in range(K) if active[best, b])
+                    for a in range(K) if active[i, a]]) for i in range(P)]
+    assert got["rules_std"] == pytest.approx(np.std(counts), rel=1e-6)
+    assert got["fitness_std"] == pytest.approx(np.std(fitness[np.isfinite(fitness)]), rel=1e-5)
+    assert got["site_distance"] == pytest.approx(np.mean(per), rel=1e-5)
+    # A population of copies of its best has no diversity at all.
+    same = jax.tree.map(lambda a: jnp.broadcast_to(a[best], a.shape), pop)
+    zero = diversity(same, jnp.full(P, 0.5, jnp.float32), jnp.asarray(0))
+    assert all(float(v) == 0.0 for v in zero.values())
+
 # ---------------------------------------------------------------- determinism, runs, checkpoints
 @pytest.mark.slow
 def test_determinism_and_no_recompile(caplog):

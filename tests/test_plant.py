@@ -176,12 +176,14 @@ def test_cli_tiny_protocol_writes_every_file_and_improves(tmp_path, capsys):
     argv = ["plant", "--runs", "2", "--generations", "6", "--chunk", "3", "--pop-size", "8", "--out", str(out),
             "--finetune", "--ft-sites", "--ft-every", "3", "--ft-steps", "3", "--ft-top", "2", "--no-progress"]
     assert cli.main(argv) == 0
-    for name in ("summary.json", "table.md", "best_rules.json", "rms_curves.png", "tracking.png", "checkpoint.npz"):
+    for name in ("summary.json", "table.md", "best_rules.json", "rms_curves.png", "tracking.png", "diversity.png",
+                 "checkpoint.npz"):
         assert (out / name).stat().st_size > 0, name
     assert not list(out.glob("*.tmp*"))
     s = json.loads((out / "summary.json").read_text())
     assert s["protocol"]["runs"] == 2 and s["finetune"]["every"] == 3 and len(s["rms_per_run"]) == 2
     assert s["finetune"]["sites"] and s["method"] == "rfvjax GA + fine-tuning (sites)"
+    assert set(s["diversity"]["site_distance"]) == {"1", "6"} and s["diversity"]["rules_mean"]["1"] >= plant.MIN_RULES
     assert s["rms"]["best"] < s["rms_generation0"]["best"]  # evolution + fine-tuning improved on generation 0
     assert s["best_rms_recomputed"] == s["rms"]["best"] and s["best_rms_recomputed_identical"]  # batch-invariant
     table = (out / "table.md").read_text()

@@ -233,7 +233,9 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         for k, v in metrics.items():
             v = np.asarray(v)
             v = np.moveaxis(v, -1, 0) if runs is not None else v  # (gens, [runs])
-            history.setdefault(k, []).extend(list(v))
+            # A metric added after a resumed checkpoint was written is NaN before the resume.
+            history.setdefault(k, [np.full(v.shape[1:], np.nan, v.dtype)] * done)
+            history[k].extend(list(v))
         done += n
         if checkpoint is not None:
             hist = {k: np.moveaxis(np.stack(v), 0, -1) for k, v in history.items()}

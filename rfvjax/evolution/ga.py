@@ -29,7 +29,7 @@ from rfvjax.controller import Controller, ControllerSpec
 from rfvjax.evolution import operators as ops
 from rfvjax.ordered import fmean, fsum
 
-__all__ = ["GAConfig", "GAParams", "GAState", "default_params", "init", "ask", "tell", "revise"]
+__all__ = ["GAConfig", "GAParams", "GAState", "default_params", "init", "ask", "tell", "revise", "diversity"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,8 +195,37 @@ def tell(key, population: Controller, fitness: jax.Array, state: GAState, params
         "mean": fsum(jnp.where(finite, fitness, 0.0)) / jnp.maximum(jnp.sum(finite), 1),
         "best_ever": best_fitness,
         "rules_mean": fmean(jnp.sum(population.active, axis=1).astype(fitness.dtype)),
+        **diversity(population, fitness, i),
     }
     return state, metrics
+
+
+def diversity(population: Controller, fitness: jax.Array, best: jax.Array) -> dict:
+    """How varied a population is (the evidence for a stalled search):
+
+    * ``rules_std``: standard deviation of the rule counts;
+    * ``fitness_std``: standard deviation of the finite fitness values;
+    * ``site_distance``: mean over individuals of the mean distance from each active site to
+      the nearest active site of the generation's best (unit-cube units; 0 when every
+      individual's sites are a subset of the best's, as in a converged population).
+
+    Fixed-order sums (rfvjax.ordered), like every metric: a run's figures do not depend on the
+    batch it runs in.
+    """
+    dt = fitness.dtype
+    counts = jnp.sum(population.active, axis=1).astype(dt)
+    finite = jnp.isfinite(fitness)
+    nf = jnp.maximum(jnp.sum(finite), 1).astype(dt)
+    fmu = fsum(jnp.where(finite, fitness, 0.0)) / nf
+    fvar = fsum(jnp.where(finite, (fitness - fmu) ** 2, 0.0)) / nf
+    best_sites, best_active = population.sites[best], population.active[best]
+    diff = population.sites[:, :, None, :] - best_sites[None, None, :, :]  # (P, K, K, n)
+    d = jnp.sqrt(fsum(diff * diff))
+    nearest = jnp.min(jnp.where(best_active[None, None, :], d, jnp.inf), axis=2)  # (P, K)
+    act = population.active
+    per = fsum(jnp.where(act, nearest, 0.0)) / jnp.maximum(counts, 1.0)
+    return {"rules_std": jnp.sqrt(fmean((counts - fmean(counts)) ** 2)), "fitness_std": jnp.sqrt(fvar),
+            "site_distance": fmean(per)}
 
 
 def revise(state: GAState, population: Controller, fitness: jax.Array, config: GAConfig) -> GAState:

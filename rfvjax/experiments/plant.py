@@ -9,6 +9,8 @@ available devices), optionally with Lamarckian fine-tuning, then writes to ``out
 * ``rms_curves.png``: best-of-generation RMS per generation (median and 10-90 % band over runs);
 * ``tracking.png``: y_r against y_p for the best controller over the 250 steps (the paper's
   Fig. 7 kind), with the control u and the internal unit, and the held-out reference below;
+* ``diversity.png``: rule counts, site spread and fitness spread of the populations per
+  generation (why a search stalls);
 * ``checkpoint.npz``: the GA state after every chunk (``resume=True`` continues it).
 
 Files are written atomically (temporary file, then rename): an interrupted run leaves the
@@ -113,6 +115,7 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
                description=f"best of {runs} runs x {generations} generations ({label}); RMS {best_fit[i]:.5f}")
     track = _reevaluate(spec, best)
     _figures(out, label, runs, curves, track)
+    _diversity_figure(out, label, hist)
     summary = _summary(label, config, finetune, seed=seed, runs=runs, generations=generations, best_fit=best_fit,
                        hist=hist, i=i, best=best, track=track, wall=wall, compile_s=compile_s)
     table = table1([summary]) + "\n"
@@ -121,7 +124,7 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
     print(table)
     print(f"best controller: {summary['best_rules']} rules, RMS {best_fit[i]:.4f} (held-out reference "
           f"{track['rms_held']:.4f}); wall time {wall:.0f} s, of which compiling {compile_s:.0f} s")
-    print(f"wrote {out / 'summary.json'}, table.md, best_rules.json, rms_curves.png, tracking.png")
+    print(f"wrote {out / 'summary.json'}, table.md, best_rules.json, rms_curves.png, tracking.png, diversity.png")
     return summary
 
 
@@ -204,6 +207,29 @@ def _figures(out, label, runs, curves, track) -> None:
     savefig(fig, out / "tracking.png")
 
 
+def _diversity_figure(out, label, hist) -> None:
+    """``diversity.png``: how varied the populations are over the generations (median over runs
+    and the 10-90 % band), beside the best RMS: the picture of a stalled search."""
+    import matplotlib.pyplot as plt
+
+    panels = [("best", "best RMS of the generation", True), ("rules_mean", "mean rule count", False),
+              ("rules_std", "std of rule counts", False), ("site_distance", "site distance to the best", True),
+              ("fitness_std", "std of the finite RMS values", True)]
+    panels = [p for p in panels if p[0] in hist]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(7, 2.0 * len(panels)), sharex=True)
+    for ax, (key, title, log) in zip(np.atleast_1d(axes), panels):
+        v = np.asarray(hist[key], np.float64)  # (runs, generations)
+        v = np.where(np.isfinite(v), v, np.nan)
+        g = np.arange(1, v.shape[-1] + 1)
+        ax.fill_between(g, np.nanpercentile(v, 10, axis=0), np.nanpercentile(v, 90, axis=0), alpha=0.3)
+        ax.plot(g, np.nanmedian(v, axis=0))
+        ax.set(title=title, yscale="log" if log else "linear")
+    np.atleast_1d(axes)[-1].set_xlabel("generation")
+    fig.suptitle(f"{label}: population diversity (median and 10-90 % of runs)")
+    fig.tight_layout()
+    savefig(fig, out / "diversity.png")
+
+
 def _summary(label, config, finetune, *, seed, runs, generations, best_fit, hist, i, best, track, wall,
              compile_s) -> dict:
     from rfvjax.tasks import plant
@@ -217,6 +243,10 @@ def _summary(label, config, finetune, *, seed, runs, generations, best_fit, hist
         "rms": _rms_stats(best_fit),
         "rms_per_run": best_fit.tolist(),
         "rms_generation0": _rms_stats(np.asarray(hist["best"])[:, 0]),  # best of the initial populations
+        # Population diversity (rfvjax.evolution.ga.diversity), median over runs, at a few generations.
+        "diversity": {k: {str(g): float(np.nanmedian(np.asarray(hist[k], np.float64)[:, g - 1]))
+                          for g in sorted({1, 10, 100, 300, generations} & set(range(1, generations + 1)))}
+                      for k in ("rules_mean", "rules_std", "site_distance", "fitness_std") if k in hist},
         "best_run": i,
         "best_rules": int(np.sum(np.asarray(best.active))),
         "best_rms_recomputed": track["rms"],
@@ -230,3 +260,80 @@ def _summary(label, config, finetune, *, seed, runs, generations, best_fit, hist
         "machine": machine(),
         "versions": versions("jax", "jaxlib", "numpy", "optax"),
     }
+
+
+def reference_construction(n_rules: int = 40, *, refine_steps: int = 300, learning_rate: float = 0.002,
+                           site_learning_rate: float = 0.0005, seed: int = 0) -> dict:
+    """A hand-built controller for the plant, the yardstick the evolved rows read against.
+
+    The plant is ``f(y_p(t), y_p(t-1)) + u(t)``, so on the ideal trajectory (``y_p = y_r``) the
+    control ``u(t) = y_r(t+1) - f(y_r(t), y_r(t-1))`` tracks exactly, and the internal unit can
+    carry ``y_p(t)`` to the next step exactly (``h' = I_2``, linear in the normalised inputs).
+
+    1. Sites: the cube's 8 corners (the whole domain is then inside the hull) and k-means
+       centres of the ideal trajectory's rule inputs ``[y_r(t+1), y_r(t), h(t)]``.
+    2. Consequents: ``h' = I_2`` in every rule; ``u``'s by least squares on the ideal
+       trajectory (with the sites fixed the output is linear in them).
+    3. Refinement: Adam on the closed-loop RMS through sites and consequents together
+       (:func:`rfvjax.evolution.finetune`, ``sites=True``), keeping the best iterate.
+
+    Returns a dict of RMS figures (one-step open-loop error of the fit, closed loop before and
+    after refinement, on the paper's reference and on :data:`HELD_OUT`), the wall time and the
+    refined controller (``"controller"``).
+    """
+    import jax
+    import jax.numpy as jnp
+    from scipy.cluster.vq import kmeans2
+
+    from rfvjax import delaunay
+    from rfvjax.controller import Controller
+    from rfvjax.evolution import FinetuneConfig, finetune
+    from rfvjax.tasks import plant
+
+    if not 8 < n_rules <= plant.CAPACITY:
+        raise ValueError(f"n_rules must be in (8, {plant.CAPACITY}] (the 8 corners and at least one centre)")
+    t0 = time.perf_counter()
+    spec = plant.make_spec()
+    lo, hi = plant.BOUNDS
+    yr = plant.reference().astype(np.float64)
+    yp = np.concatenate([[0.0], yr[:-1]])  # y_p(t) on the ideal trajectory, t = 0 .. T-1
+    yp_prev = np.concatenate([[0.0, 0.0], yr[:-2]])
+    norm = lambda v: np.clip((v - lo) / (hi - lo), 0.0, 1.0)  # noqa: E731
+    h = np.concatenate([[0.0], norm(yp[:-1])])  # h(0) = 0, then the remembered normalised y_p(t-1)
+    X = np.stack([norm(yr), norm(yp), h], axis=1)  # (T, 3) rule inputs
+    u = yr - plant.plant_next(yp, yp_prev, 0.0)  # the exact control on the ideal trajectory
+
+    corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1])).reshape(3, -1).T.astype(np.float64)
+    centres, _ = kmeans2(X, n_rules - 8, seed=seed, minit="++")
+    K = plant.CAPACITY
+    sites = np.zeros((K, 3))
+    sites[:n_rules] = np.vstack([corners, centres])
+    active = np.arange(K) < n_rules
+    mu = np.asarray(delaunay.membership(jnp.asarray(sites, jnp.float32), jnp.asarray(active),
+                                        jnp.asarray(X, jnp.float32), out_of_hull=spec.out_of_hull), np.float64)
+    Xa = np.concatenate([np.ones((len(X), 1)), X], axis=1)  # (T, 4): the consequent's [1, I]
+    Phi = (mu[:, :n_rules, None] * Xa[:, None, :]).reshape(len(X), -1)
+    # A small ridge: rules the trajectory barely visits (the corners) get near-zero consequents.
+    lam = 1e-6
+    a = np.linalg.solve(Phi.T @ Phi + lam * np.eye(Phi.shape[1]), Phi.T @ u)
+    coeffs = np.zeros((K, 2, 4))
+    coeffs[:n_rules, 0] = a.reshape(n_rules, 4)
+    coeffs[:n_rules, 1, 2] = 1.0  # h' = I_2: the normalised y_p(t)
+    one_step = float(np.sqrt(np.mean((Phi @ a - u) ** 2)))
+
+    ctrl = Controller(jnp.asarray(sites, jnp.float32), jnp.asarray(coeffs, jnp.float32), jnp.asarray(active),
+                      jnp.zeros(K, bool))
+    yr32 = jnp.asarray(plant.reference())
+    held = jnp.asarray(plant.reference(plant.excitation(**HELD_OUT)))
+    before = (float(plant.rms(spec, ctrl, yr32)), float(plant.rms(spec, ctrl, held)))
+    cfg = FinetuneConfig(steps=refine_steps, learning_rate=learning_rate, top=1, sites=True,
+                         site_learning_rate=site_learning_rate)
+    pop = jax.tree.map(lambda v: jnp.stack([v, v])[None], ctrl)  # one run of two copies
+    fit0 = jnp.full((1, 2), before[0], jnp.float32)
+    fitness = plant.paper_fitness(spec)
+    new, _, _ = jax.jit(lambda p, f: finetune(fitness, p, f, cfg))(pop, fit0)
+    refined = jax.tree.map(lambda v: v[0, 0], new)
+    after = (float(plant.rms(spec, refined, yr32)), float(plant.rms(spec, refined, held)))
+    return {"n_rules": n_rules, "one_step_rms": one_step, "rms_lstsq": before[0], "rms_lstsq_held_out": before[1],
+            "rms": after[0], "rms_held_out": after[1], "refine_steps": refine_steps, "learning_rate": learning_rate,
+            "site_learning_rate": site_learning_rate, "wall_time_s": time.perf_counter() - t0, "controller": refined}

@@ -144,7 +144,9 @@ def rms(spec: ControllerSpec, ctrl: Controller, yr: jax.Array) -> jax.Array:
 
 def population_rms(spec: ControllerSpec, yr: jax.Array):
     """A fitness function for :func:`rfvjax.evolution.evolve`: population -> (P,) RMS."""
-    yr = jnp.asarray(yr)
+    # A NumPy constant, not a jax array: made inside a trace (a first call under jit), a jax
+    # array would be that trace's tracer, and a cached fitness function would leak it.
+    yr = np.asarray(yr)
 
     def fitness(pop):
         yp = simulate_population(spec, pop, yr)[0]
