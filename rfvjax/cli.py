@@ -146,7 +146,7 @@ def _plant(args) -> int:
     try:
         plant.run(args.out, runs=args.runs, generations=args.generations, seed=args.seed, pop_size=args.pop_size,
                   chunk=args.chunk, finetune=ft, resume=args.resume, progress=not args.no_progress,
-                  out_of_hull=args.out_of_hull)
+                  out_of_hull=args.out_of_hull, train_references=args.train_references)
     except BAD_FILE_ERRORS as e:
         return _fail("plant", e)
     return 0
@@ -359,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from rfvjax.evolution.finetune import FinetuneConfig
     from rfvjax.experiments import khepera, plant
+    from rfvjax.tasks import plant as plant_task
 
     ap = argparse.ArgumentParser(prog="rfvjax", description="Recurrent Fuzzy Voronoi controllers in JAX")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -380,6 +381,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
     pl.add_argument("--no-progress", action="store_true", help="no progress bar")
     _out_of_hull_option(pl)
+    n_refs = len(plant_task.TRAINING_EXCITATIONS)
+    pl.add_argument("--train-references", type=int, default=0, metavar="N", choices=range(n_refs + 1),
+                    help=f"also train on N other references, 0 to {n_refs} (default 0: the paper's reference alone; "
+                         "the table stays the paper reference's RMS)")
     ftd = {f.name: f.default for f in dataclasses.fields(FinetuneConfig)}
     ft = pl.add_argument_group("hybrid: Lamarckian fine-tuning with Adam (beyond the paper)")
     ft.add_argument("--finetune", action="store_true", help="enable fine-tuning (of the consequents)")

@@ -51,8 +51,9 @@ def test_table1_layouts():
     ft = {"every": 3, "steps": 4, "top": 2, "learning_rate": 0.01}
     rows = plant.table1([_plant_summary(), _plant_summary(method="rfvjax GA + fine-tuning", finetune=ft)],
                         benchmark=True).splitlines()
-    assert rows[4] == "| RFV (paper) | 50 x 1200 | 0.0775 |  | 0.0235 |  |  |  |"
-    assert rows[5] == "| rfvjax GA | 2 x 4 | 0.1250 | 0.1200 | 0.1000 | 0.1500 | 0.5000 | 1.5 |"
+    assert rows[4] == "| RFV (paper) | 50 x 1200 | 0.0775 |  | 0.0235 |  |  |  |  |"
+    # A summary from before the per-run held-out figures leaves their mean blank.
+    assert rows[5] == "| rfvjax GA | 2 x 4 | 0.1250 | 0.1200 | 0.1000 | 0.1500 | 0.5000 |  | 1.5 |"
     assert rows[6].startswith("| rfvjax GA + fine-tuning (every 3, 4 Adam steps, top 2, lr 0.01) | 2 x 4 |")
 
 

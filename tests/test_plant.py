@@ -77,6 +77,23 @@ def test_closed_loop_matches_python_loop_and_population_equals_single():
         np.testing.assert_allclose(np.asarray(yps[0]), ref, atol=1e-8)
 
 
+@pytest.mark.slow
+def test_multi_reference_fitness_matches_python_loops():
+    rng = np.random.default_rng(5)
+    with jax.enable_x64(True):
+        yrs = plant.training_references(2, np.float64)[:, :60]
+        pop = [_controller(rng, n) for n in (16, 19)]
+        got = plant.multi_reference_rms(SPEC, yrs)(jax.tree.map(lambda *a: jnp.stack(a), *pop))
+        for c, g in zip(pop, np.asarray(got)):
+            mse = [np.mean((y - _python_closed_loop(c, y)) ** 2) for y in yrs]
+            assert float(g) == pytest.approx(math.sqrt(np.mean(mse)), rel=1e-9)
+    assert plant.training_fitness(plant.make_spec(), 0) is plant.paper_fitness(plant.make_spec())
+    with pytest.raises(ValueError, match="n_extra"):
+        plant.training_references(len(plant.TRAINING_EXCITATIONS) + 1)
+    # The training references never use the held-out periods.
+    from rfvjax.experiments.plant import HELD_OUT
+    assert not {p for e in plant.TRAINING_EXCITATIONS for p in e["periods"]} & set(HELD_OUT["periods"])
+
 def test_overflowing_loop_scores_worst():
     rng = np.random.default_rng(1)
     c = _controller(rng, 15, jnp.float32)
@@ -174,7 +191,8 @@ def test_closed_loop_gradient_in_the_sites_and_finetuning_them():
 def test_cli_tiny_protocol_writes_every_file_and_improves(tmp_path, capsys):
     out = tmp_path / "plant"
     argv = ["plant", "--runs", "2", "--generations", "6", "--chunk", "3", "--pop-size", "8", "--out", str(out),
-            "--finetune", "--ft-sites", "--ft-every", "3", "--ft-steps", "3", "--ft-top", "2", "--no-progress"]
+            "--finetune", "--ft-sites", "--ft-every", "3", "--ft-steps", "3", "--ft-top", "2", "--no-progress",
+            "--train-references", "1"]
     assert cli.main(argv) == 0
     for name in ("summary.json", "table.md", "best_rules.json", "rms_curves.png", "tracking.png", "diversity.png",
                  "checkpoint.npz"):
@@ -182,12 +200,17 @@ def test_cli_tiny_protocol_writes_every_file_and_improves(tmp_path, capsys):
     assert not list(out.glob("*.tmp*"))
     s = json.loads((out / "summary.json").read_text())
     assert s["protocol"]["runs"] == 2 and s["finetune"]["every"] == 3 and len(s["rms_per_run"]) == 2
-    assert s["finetune"]["sites"] and s["method"] == "rfvjax GA + fine-tuning (sites)"
+    assert s["finetune"]["sites"] and s["method"] == "rfvjax GA + fine-tuning (sites), 2 training references"
+    # The GA trained on two references; the table is each run's best on the paper's reference.
+    assert s["protocol"]["train_references"] == [{"periods": [15.0, 40.0], "amplitudes": [0.3, 0.3]}]
+    assert s["rms_per_run"] != s["training_fitness_per_run"] and len(s["rms_held_out_per_run"]) == 2
+    assert s["best_rms_held_out"] == s["rms_held_out_per_run"][s["best_run"]]
     assert set(s["diversity"]["site_distance"]) == {"1", "6"} and s["diversity"]["rules_mean"]["1"] >= plant.MIN_RULES
-    assert s["rms"]["best"] < s["rms_generation0"]["best"]  # evolution + fine-tuning improved on generation 0
+    # Evolution + fine-tuning improved on generation 0 (in the training fitness, which it sees).
+    assert min(s["training_fitness_per_run"]) < s["rms_generation0"]["best"]
     assert s["best_rms_recomputed"] == s["rms"]["best"] and s["best_rms_recomputed_identical"]  # batch-invariant
     table = (out / "table.md").read_text()
-    assert "RFV (paper)" in table and "0.0775" in table and "rfvjax GA + fine-tuning (sites)" in table
+    assert "RFV (paper)" in table and "0.0775" in table and "rfvjax GA + fine-tuning (sites), 2 training" in table
     spec, ctrl = rules.load(out / "best_rules.json")
     assert spec == plant.make_spec() and int(ctrl.active.sum()) == s["best_rules"]
     assert "best controller" in capsys.readouterr().out

@@ -147,7 +147,7 @@ def shard_runs(carry, devices: int):
 def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig, params: GAParams | None = None,
            generations: int = 100, *, runs: int | None = None, chunk: int = 10, apriori: Controller | None = None,
            checkpoint: str | Path | None = None, resume: bool = False, progress: bool = True, shard: bool = True,
-           finetune: FinetuneConfig | None = None):
+           finetune: FinetuneConfig | None = None, task: dict | None = None):
     """Runs the GA.
 
     Args:
@@ -168,6 +168,8 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         last; ``fitness_fn`` must then be differentiable in what moves. The history
         gets ``finetune_gain``: the per-run improvement of the best fitness, at the generations
         where it ran (0 elsewhere).
+      task: JSON-able settings of the task behind ``fitness_fn`` (its training references, say),
+        recorded in the checkpoint: a resume with other settings is refused.
 
     Returns:
       (final carry state, history): ``state`` is a :class:`GAState` (with a leading runs axis
@@ -190,13 +192,14 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
     done, history = 0, {}
     ft_meta = None if finetune is None else finetune.meta()
     meta = {"generations": generations, "runs": runs, "chunk": chunk, "pop_size": config.pop_size, "finetune": ft_meta,
-            "out_of_hull": config.spec.out_of_hull}
+            "out_of_hull": config.spec.out_of_hull, "task": task}
     if checkpoint is not None and resume and Path(checkpoint).exists():
         expect = {"chunk": chunk, "runs": runs, "finetune": ft_meta, "pop_size": config.pop_size,
-                  "out_of_hull": config.spec.out_of_hull}
-        # Checkpoints written before the out-of-hull option existed used the one rule there was.
+                  "out_of_hull": config.spec.out_of_hull, "task": task}
+        # Checkpoints written before the out-of-hull option existed used the one rule there was,
+        # and those written before task settings existed had none.
         carry, done, history, _ = ckpt.load(checkpoint, carry, expect=expect,
-                                            missing={"out_of_hull": delaunay.LEGACY_OUT_OF_HULL})
+                                            missing={"out_of_hull": delaunay.LEGACY_OUT_OF_HULL, "task": None})
         history = {k: list(np.moveaxis(v, -1, 0)) for k, v in history.items()}
     devices = _devices(runs, shard)
     carry = shard_runs(carry, devices)

@@ -57,7 +57,7 @@ def table1(summaries, *, benchmark: bool = False) -> str:
     """
     from rfvjax.tasks.plant import PAPER_TABLE1
 
-    blank = [""] if benchmark else []
+    blank = ["", ""] if benchmark else []
     rows = [[f"{k} (paper)", "50 x 1200", f"{v['mean']:.4f}", "", f"{v['best']:.4f}", "", ""] + blank
             for k, v in PAPER_TABLE1.items()]
     for s in summaries:
@@ -69,28 +69,37 @@ def table1(summaries, *, benchmark: bool = False) -> str:
             sites = f", site lr {ft['site_learning_rate']}" if ft and ft.get("sites") else ""
             label = s["method"] + (f" (every {ft['every']}, {ft['steps']} Adam steps, top {ft['top']}, "
                                    f"lr {ft['learning_rate']}{sites})" if ft else "")
-            rows.append([label, *cells, f"{s['best_rms_held_out']:.4f}", f"{s['wall_time_s'] / 60:.1f}"])
+            held = s.get("rms_held_out")  # summaries before the per-run held-out figures lack it
+            rows.append([label, *cells, f"{s['best_rms_held_out']:.4f}", f"{held['mean']:.4f}" if held else "",
+                         f"{s['wall_time_s'] / 60:.1f}"])
         else:
             rows.append([f"**{s['method']}**", *cells, f"{r['std']:.4f}"])
     if benchmark:
         return markdown_table(["method", "runs x gens", "mean RMS", "median", "best", "worst", "best, held-out ref.",
-                               "wall min"], rows)
+                               "mean of the runs' bests, held-out", "wall min"], rows)
     return markdown_table(["method", "runs x generations", "mean RMS", "median", "best", "worst", "std"], rows,
                           tight_blanks=True)
 
 
 def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: int = 0, pop_size: int = 50,
         chunk: int = 20, finetune=None, resume: bool = False, progress: bool = True,
-        out_of_hull: str | None = None) -> dict:
+        out_of_hull: str | None = None, train_references: int = 0) -> dict:
     """Runs the protocol and writes the results folder; returns the summary dict.
 
     The defaults are the paper's protocol (``rfvjax plant`` takes its own from here).
     ``finetune`` is None (the paper's GA) or a :class:`~rfvjax.evolution.FinetuneConfig`.
     ``out_of_hull``: the membership rule outside the sites' hull (default the library's,
     :data:`rfvjax.delaunay.DEFAULT_OUT_OF_HULL`).
+    ``train_references``: how many of :data:`rfvjax.tasks.plant.TRAINING_EXCITATIONS` the GA
+    trains on beside the paper's reference (0, the paper's protocol: its reference alone). The
+    table's figures stay the paper reference's RMS of each run's best.
     """
+    from rfvjax.tasks import plant
+
     if runs < 1 or generations < 1 or pop_size < 2 or chunk < 1:
         raise ValueError("runs, generations and chunk must be >= 1 and pop_size >= 2")
+    if not 0 <= train_references <= len(plant.TRAINING_EXCITATIONS):
+        raise ValueError(f"train_references must be in [0, {len(plant.TRAINING_EXCITATIONS)}], got {train_references}")
     import jax
     import matplotlib
 
@@ -98,26 +107,29 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
 
     from rfvjax import rules
     from rfvjax.evolution import GAConfig
-    from rfvjax.tasks import plant
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     spec = plant.make_spec() if out_of_hull is None else plant.make_spec(out_of_hull=out_of_hull)
     config = GAConfig(spec, pop_size=pop_size, init_rules=(plant.MIN_RULES, 12))
-    fitness = plant.paper_fitness(spec)
+    fitness = plant.training_fitness(spec, train_references)
     label = "rfvjax GA" + ("" if finetune is None else " + fine-tuning" + (" (sites)" if finetune.sites else ""))
+    if train_references:
+        label += f", {1 + train_references} training references"
     print(f"{label}: {runs} runs x {generations} generations, population {pop_size}, on "
           f"{len(jax.devices())} {jax.devices()[0].platform} device(s); results go to {out.resolve()}")
     state, hist, wall, compile_s = _protocol(out, fitness, config, seed=seed, runs=runs, generations=generations,
-                                             chunk=chunk, finetune=finetune, resume=resume, progress=progress)
-    best_fit, i, best, curves = _analyse(state, hist)
+                                             chunk=chunk, finetune=finetune, resume=resume, progress=progress,
+                                             task={"train_references": train_references} if train_references else None)
+    train_fit, best_fit, held_fit, i, best, curves = _analyse(spec, state, hist, train_references)
     rules.save(out / "best_rules.json", spec, best, names=NAMES,
                description=f"best of {runs} runs x {generations} generations ({label}); RMS {best_fit[i]:.5f}")
     track = _reevaluate(spec, best)
     _figures(out, label, runs, curves, track)
     _diversity_figure(out, label, hist)
     summary = _summary(label, config, finetune, seed=seed, runs=runs, generations=generations, best_fit=best_fit,
-                       hist=hist, i=i, best=best, track=track, wall=wall, compile_s=compile_s)
+                       hist=hist, i=i, best=best, track=track, wall=wall, compile_s=compile_s,
+                       train_fit=train_fit, held_fit=held_fit, train_references=train_references)
     table = table1([summary]) + "\n"
     atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     atomic_write(out / "table.md", table)
@@ -128,27 +140,37 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
     return summary
 
 
-def _protocol(out, fitness, config, *, seed, runs, generations, chunk, finetune, resume, progress):
+def _protocol(out, fitness, config, *, seed, runs, generations, chunk, finetune, resume, progress, task):
     """The GA runs, checkpointed in ``out``: (final state, history, wall seconds, compile seconds)."""
     from rfvjax.evolution import evolve
 
     compile_s = compile_clock()
     t0 = time.perf_counter()
     state, hist = evolve(seed, fitness, config, generations=generations, runs=runs, chunk=chunk,
-                         checkpoint=out / "checkpoint.npz", resume=resume, progress=progress, finetune=finetune)
+                         checkpoint=out / "checkpoint.npz", resume=resume, progress=progress, finetune=finetune,
+                         task=task)
     return state, hist, time.perf_counter() - t0, compile_s()
 
 
-def _analyse(state, hist):
-    """Each run's best RMS, the best run, its controller and the best-so-far curves (runs, generations)."""
+def _analyse(spec, state, hist, train_references):
+    """Each run's best: its training fitness, its RMS on the paper's reference and on the held-out
+    one; the best run (by the paper's reference), its controller, and the best-so-far curves of
+    the training fitness (runs, generations)."""
     import jax
 
-    best_fit = np.asarray(state.best_fitness, np.float64)  # (runs,)
+    from rfvjax.tasks import plant
+
+    train_fit = np.asarray(state.best_fitness, np.float64)  # (runs,)
+    # Each run's best re-evaluated (batch-invariant: with the paper's reference alone these are
+    # the GA's own figures bit for bit).
+    score = lambda yr: np.asarray(jax.jit(plant.population_rms(spec, yr))(state.best), np.float64)  # noqa: E731
+    best_fit = train_fit if train_references == 0 else score(plant.reference())
+    held_fit = score(plant.reference(plant.excitation(**HELD_OUT)))
     i = int(np.argmin(best_fit))
     best = jax.tree.map(lambda a: a[i], state.best)
     curves = np.minimum.accumulate(np.asarray(hist["best"], np.float64), axis=1)  # best so far per run
-    curves[:, -1] = np.minimum(curves[:, -1], best_fit)  # a final fine-tuning is not in the history
-    return best_fit, i, best, curves
+    curves[:, -1] = np.minimum(curves[:, -1], train_fit)  # a final fine-tuning is not in the history
+    return train_fit, best_fit, held_fit, i, best, curves
 
 
 def _reevaluate(spec, best) -> dict:
@@ -231,18 +253,25 @@ def _diversity_figure(out, label, hist) -> None:
 
 
 def _summary(label, config, finetune, *, seed, runs, generations, best_fit, hist, i, best, track, wall,
-             compile_s) -> dict:
+             compile_s, train_fit, held_fit, train_references) -> dict:
     from rfvjax.tasks import plant
 
     return {
         "method": label,
         "protocol": {"runs": runs, "generations": generations, "pop_size": config.pop_size, "seed": seed,
                      **ga_settings(config), "rules": [plant.MIN_RULES, plant.CAPACITY],
-                     "inputs": NAMES["input_names"], "input_bounds": list(plant.BOUNDS), "horizon": plant.T},
+                     "inputs": NAMES["input_names"], "input_bounds": list(plant.BOUNDS), "horizon": plant.T,
+                     "train_references": [{k: list(v) for k, v in e.items()} for e in
+                                          plant.TRAINING_EXCITATIONS[:train_references]]},
         "finetune": None if finetune is None else dataclasses.asdict(finetune),
-        "rms": _rms_stats(best_fit),
+        "rms": _rms_stats(best_fit),  # each run's best on the paper's reference
         "rms_per_run": best_fit.tolist(),
-        "rms_generation0": _rms_stats(np.asarray(hist["best"])[:, 0]),  # best of the initial populations
+        "training_fitness_per_run": train_fit.tolist(),  # RMS over every training reference
+        "rms_held_out": _rms_stats(held_fit),
+        "rms_held_out_per_run": held_fit.tolist(),
+        # The initial populations' best training fitness (the paper reference's RMS without
+        # training references): what evolution starts from.
+        "rms_generation0": _rms_stats(np.asarray(hist["best"])[:, 0]),
         # Population diversity (rfvjax.evolution.ga.diversity), median over runs, at a few generations.
         "diversity": {k: {str(g): float(np.nanmedian(np.asarray(hist[k], np.float64)[:, g - 1]))
                           for g in sorted({1, 10, 100, 300, generations} & set(range(1, generations + 1)))}

@@ -41,8 +41,9 @@ import numpy as np
 from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
 from rfvjax.ordered import fmean
 
-__all__ = ["T", "BOUNDS", "CAPACITY", "MIN_RULES", "PAPER_TABLE1", "make_spec", "excitation", "reference",
-           "plant_next", "simulate", "simulate_population", "rms", "tracking_rms", "population_rms", "paper_fitness"]
+__all__ = ["T", "BOUNDS", "CAPACITY", "MIN_RULES", "PAPER_TABLE1", "TRAINING_EXCITATIONS", "make_spec", "excitation",
+           "reference", "training_references", "plant_next", "simulate", "simulate_population", "rms", "tracking_rms",
+           "population_rms", "paper_fitness", "multi_reference_rms", "training_fitness"]
 
 T = 250  # control steps
 BOUNDS = (-2.5, 2.5)  # normalisation range of both controller inputs
@@ -55,6 +56,22 @@ PAPER_TABLE1 = {
     "TRFN + GA": {"mean": 0.0910, "best": 0.0536},
     "RFV": {"mean": 0.0775, "best": 0.0235},
 }
+
+
+# Extra excitations for training on more than the paper's reference (beyond the paper), in the
+# order ``--train-references N`` takes them. Ours, fixed before any run: two sines each, periods
+# from 12 to 100 steps and amplitudes summing to 0.5-0.6 like the paper's (0.2 + 0.4), never
+# the held-out periods 20 and 50 (rfvjax.experiments.plant.HELD_OUT).
+TRAINING_EXCITATIONS = (
+    {"periods": (15.0, 40.0), "amplitudes": (0.3, 0.3)},
+    {"periods": (30.0, 80.0), "amplitudes": (0.25, 0.35)},
+    {"periods": (18.0, 45.0), "amplitudes": (0.35, 0.2)},
+    {"periods": (35.0, 64.0), "amplitudes": (0.2, 0.4)},
+    {"periods": (12.0, 28.0), "amplitudes": (0.3, 0.25)},
+    {"periods": (22.0, 70.0), "amplitudes": (0.4, 0.2)},
+    {"periods": (40.0, 100.0), "amplitudes": (0.3, 0.3)},
+    {"periods": (25.0, 36.0), "amplitudes": (0.35, 0.25)},
+)
 
 
 def make_spec(capacity: int = CAPACITY, refactor_every: int = 64,
@@ -82,6 +99,15 @@ def reference(r: np.ndarray | None = None, dtype=np.float32) -> np.ndarray:
     for t in range(len(r)):
         y[t + 2] = 0.6 * y[t + 1] + 0.2 * y[t] + r[t]
     return y[2:].astype(dtype)
+
+
+def training_references(n_extra: int, dtype=np.float32) -> np.ndarray:
+    """(1 + n_extra, T): the paper's reference, then the first ``n_extra`` of
+    :data:`TRAINING_EXCITATIONS`."""
+    if not 0 <= n_extra <= len(TRAINING_EXCITATIONS):
+        raise ValueError(f"n_extra must be in [0, {len(TRAINING_EXCITATIONS)}], got {n_extra}")
+    return np.stack([reference(dtype=dtype)] + [reference(excitation(**e), dtype) for e in
+                                                TRAINING_EXCITATIONS[:n_extra]])
 
 
 def plant_next(yp, yp_prev, u):
@@ -160,3 +186,55 @@ def paper_fitness(spec: ControllerSpec):
     """:func:`population_rms` on the paper's reference, cached so that repeated GA calls share
     one compiled program (``evolve`` caches on the fitness function's identity)."""
     return population_rms(spec, reference())
+
+
+def _multi_loop(yrs):
+    """:func:`_loop` with one reference per individual: state (t, reference index, y_p(t), y_p(t-1))."""
+
+    def observe(env):
+        t, k, yp, _ = env
+        return jnp.stack([yrs[k, t], yp])
+
+    def advance(env, y):
+        t, k, yp, yp_prev = env
+        nxt = plant_next(yp, yp_prev, y[0])
+        return (t + 1, k, nxt, yp), nxt
+
+    return observe, advance
+
+
+def multi_reference_rms(spec: ControllerSpec, yrs):
+    """A fitness function over several references ``yrs`` (M, T): population -> (P,) RMS over
+    all M T samples (the square root of the mean of the references' mean squared errors).
+
+    Every individual runs once per reference in one batch of M P closed loops. With M = 1 it is
+    :func:`population_rms` of that reference, to rounding.
+    """
+    yrs = np.asarray(yrs)
+    if yrs.ndim != 2:
+        raise ValueError(f"yrs must have shape (M, T), got {yrs.shape}")
+    M, Tr = yrs.shape
+
+    def fitness(pop):
+        dt = pop.sites.dtype
+        P = pop.sites.shape[0]
+        tiled = jax.tree.map(lambda a: jnp.tile(a, (M,) + (1,) * (a.ndim - 1)), pop)  # (M P, ...), reference-major
+        k = jnp.repeat(jnp.arange(M, dtype=jnp.int32), P)
+        zero = jnp.zeros((M * P,), dt)
+        env0 = (jnp.zeros((M * P,), jnp.int32), k, zero, zero)
+        _, yp, _, _ = population_closed_loop(spec, tiled, *_multi_loop(jnp.asarray(yrs, dt)), env0, Tr)
+        err = (jnp.asarray(yrs, dt)[k] - yp) ** 2  # (M P, T)
+        mse = fmean(err).reshape(M, P)  # fixed-order means (rfvjax.ordered): batch-invariant
+        e = jnp.sqrt(fmean(mse.T))
+        return jnp.where(jnp.isfinite(e), e, jnp.inf)
+
+    return fitness
+
+
+@functools.lru_cache(maxsize=8)
+def training_fitness(spec: ControllerSpec, n_extra: int = 0):
+    """The GA's fitness with ``n_extra`` training references beside the paper's (0: the paper's
+    own, :func:`paper_fitness`), cached like it."""
+    if n_extra == 0:
+        return paper_fitness(spec)
+    return multi_reference_rms(spec, training_references(n_extra))
