@@ -24,12 +24,15 @@ def test_stats_know_which_end_is_best():
 def test_ga_settings_are_the_engines():
     config = GAConfig(SPEC, pop_size=8, tournament_size=3, elites=2, init_rules=(2, 4))
     s = common.ga_settings(config)
-    assert s == {"p_crossover": 0.8, "p_mutation": 0.3, "p_add": 0.1, "p_delete": 0.1, "tournament_size": 3,
-                 "elites": 2, "out_of_hull": SPEC.out_of_hull}
+    assert s == {"p_crossover": 0.8, "p_mutation": 0.3, "p_add": 0.1, "p_delete": 0.1, "sigma_site": 0.1,
+                 "sigma_coeff": 0.2, "init_coeff_scale": 0.5, "tournament_size": 3, "elites": 2,
+                 "out_of_hull": SPEC.out_of_hull}
     p = default_params()
     for k in ("p_crossover", "p_mutation", "p_add", "p_delete"):
         assert np.float32(s[k]) == np.asarray(getattr(p, k))
     assert common.ga_settings(config, p._replace(p_add=jnp.float32(0.25)))["p_add"] == 0.25
+    tuned = p._replace(ops=p.ops._replace(sigma_site=jnp.float32(0.025)))
+    assert common.ga_settings(config, tuned)["sigma_site"] == 0.025
 
 
 def test_markdown_table():

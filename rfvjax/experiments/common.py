@@ -45,10 +45,13 @@ def ga_settings(config, params=None) -> dict:
     from rfvjax.evolution import default_params
 
     params = default_params() if params is None else params
-    rates = {k: float(np.format_float_positional(np.asarray(getattr(params, k))[()]))
-             for k in params._fields if k.startswith("p_")}
+    short = lambda v: float(np.format_float_positional(np.asarray(v)[()]))  # noqa: E731
+    rates = {k: short(getattr(params, k)) for k in params._fields if k.startswith("p_")}
+    # The mutation scales are ours (the paper gives none): a tuned row differs from the faithful
+    # one there, so a summary records them.
+    scales = {k: short(getattr(params.ops, k)) for k in params.ops._fields}
     # The out-of-hull rule changes what every controller computes, so a summary names it.
-    return {**rates, "tournament_size": config.tournament_size, "elites": config.elites,
+    return {**rates, **scales, "tournament_size": config.tournament_size, "elites": config.elites,
             "out_of_hull": config.spec.out_of_hull}
 
 

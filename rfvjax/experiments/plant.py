@@ -83,7 +83,7 @@ def table1(summaries, *, benchmark: bool = False) -> str:
 
 def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: int = 0, pop_size: int = 50,
         chunk: int = 20, finetune=None, resume: bool = False, progress: bool = True,
-        out_of_hull: str | None = None, train_references: int = 0) -> dict:
+        out_of_hull: str | None = None, train_references: int = 0, params=None, label: str | None = None) -> dict:
     """Runs the protocol and writes the results folder; returns the summary dict.
 
     The defaults are the paper's protocol (``rfvjax plant`` takes its own from here).
@@ -93,6 +93,8 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
     ``train_references``: how many of :data:`rfvjax.tasks.plant.TRAINING_EXCITATIONS` the GA
     trains on beside the paper's reference (0, the paper's protocol: its reference alone). The
     table's figures stay the paper reference's RMS of each run's best.
+    ``params``: the GA's :class:`~rfvjax.evolution.GAParams` (default the faithful ones,
+    :func:`rfvjax.evolution.default_params`); ``label`` names the row (default from the options).
     """
     from rfvjax.tasks import plant
 
@@ -113,14 +115,16 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
     spec = plant.make_spec() if out_of_hull is None else plant.make_spec(out_of_hull=out_of_hull)
     config = GAConfig(spec, pop_size=pop_size, init_rules=(plant.MIN_RULES, 12))
     fitness = plant.training_fitness(spec, train_references)
-    label = "rfvjax GA" + ("" if finetune is None else " + fine-tuning" + (" (sites)" if finetune.sites else ""))
-    if train_references:
-        label += f", {1 + train_references} training references"
+    if label is None:
+        label = "rfvjax GA" + ("" if finetune is None else " + fine-tuning" + (" (sites)" if finetune.sites else ""))
+        if train_references:
+            label += f", {1 + train_references} training references"
     print(f"{label}: {runs} runs x {generations} generations, population {pop_size}, on "
           f"{len(jax.devices())} {jax.devices()[0].platform} device(s); results go to {out.resolve()}")
     state, hist, wall, compile_s = _protocol(out, fitness, config, seed=seed, runs=runs, generations=generations,
                                              chunk=chunk, finetune=finetune, resume=resume, progress=progress,
-                                             task={"train_references": train_references} if train_references else None)
+                                             task={"train_references": train_references} if train_references else None,
+                                             params=params)
     train_fit, best_fit, held_fit, i, best, curves = _analyse(spec, state, hist, train_references)
     rules.save(out / "best_rules.json", spec, best, names=NAMES,
                description=f"best of {runs} runs x {generations} generations ({label}); RMS {best_fit[i]:.5f}")
@@ -129,7 +133,7 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
     _diversity_figure(out, label, hist)
     summary = _summary(label, config, finetune, seed=seed, runs=runs, generations=generations, best_fit=best_fit,
                        hist=hist, i=i, best=best, track=track, wall=wall, compile_s=compile_s,
-                       train_fit=train_fit, held_fit=held_fit, train_references=train_references)
+                       train_fit=train_fit, held_fit=held_fit, train_references=train_references, params=params)
     table = table1([summary]) + "\n"
     atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     atomic_write(out / "table.md", table)
@@ -140,13 +144,13 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
     return summary
 
 
-def _protocol(out, fitness, config, *, seed, runs, generations, chunk, finetune, resume, progress, task):
+def _protocol(out, fitness, config, *, seed, runs, generations, chunk, finetune, resume, progress, task, params):
     """The GA runs, checkpointed in ``out``: (final state, history, wall seconds, compile seconds)."""
     from rfvjax.evolution import evolve
 
     compile_s = compile_clock()
     t0 = time.perf_counter()
-    state, hist = evolve(seed, fitness, config, generations=generations, runs=runs, chunk=chunk,
+    state, hist = evolve(seed, fitness, config, params, generations=generations, runs=runs, chunk=chunk,
                          checkpoint=out / "checkpoint.npz", resume=resume, progress=progress, finetune=finetune,
                          task=task)
     return state, hist, time.perf_counter() - t0, compile_s()
@@ -253,13 +257,13 @@ def _diversity_figure(out, label, hist) -> None:
 
 
 def _summary(label, config, finetune, *, seed, runs, generations, best_fit, hist, i, best, track, wall,
-             compile_s, train_fit, held_fit, train_references) -> dict:
+             compile_s, train_fit, held_fit, train_references, params) -> dict:
     from rfvjax.tasks import plant
 
     return {
         "method": label,
         "protocol": {"runs": runs, "generations": generations, "pop_size": config.pop_size, "seed": seed,
-                     **ga_settings(config), "rules": [plant.MIN_RULES, plant.CAPACITY],
+                     **ga_settings(config, params), "rules": [plant.MIN_RULES, plant.CAPACITY],
                      "inputs": NAMES["input_names"], "input_bounds": list(plant.BOUNDS), "horizon": plant.T,
                      "train_references": [{k: list(v) for k, v in e.items()} for e in
                                           plant.TRAINING_EXCITATIONS[:train_references]]},
