@@ -188,6 +188,24 @@ def test_closed_loop_gradient_in_the_sites_and_finetuning_them():
                                    np.asarray(f1).reshape(-1), rtol=1e-9)
 
 @pytest.mark.slow
+def test_reference_construction_fits_the_ideal_control_and_refines_it():
+    from rfvjax.experiments.plant import reference_construction
+
+    r = reference_construction(12, refine_steps=4)
+    c = r["controller"]
+    active = np.asarray(c.active)
+    assert active.sum() == 12 and not np.asarray(c.frozen).any()
+    sites = np.asarray(c.sites)[active]
+    assert sites.min() >= 0.0 and sites.max() <= 1.0
+    # Few rules, but the least-squares fit already tracks (the GA's initial populations score ~1).
+    assert r["one_step_rms"] < 0.05 and r["rms_lstsq"] < 0.1
+    assert r["rms"] <= r["rms_lstsq"]  # the refinement keeps its best iterate
+    spec = plant.make_spec()
+    assert float(plant.rms(spec, c, plant.reference())) == pytest.approx(r["rms"], rel=1e-6)
+    with pytest.raises(ValueError, match="n_rules"):
+        reference_construction(8)
+
+@pytest.mark.slow
 def test_cli_tiny_protocol_writes_every_file_and_improves(tmp_path, capsys):
     out = tmp_path / "plant"
     argv = ["plant", "--runs", "2", "--generations", "6", "--chunk", "3", "--pop-size", "8", "--out", str(out),
