@@ -13,6 +13,34 @@ import pytest  # noqa: E402
 from rfvjax.testing import scipy_membership_and_simplex as scipy_membership  # noqa: E402,F401
 
 
+def _mapped_regions():
+    """(memory maps of this process, the kernel's limit), or None where /proc does not say."""
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            limit = int(f.read())
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f), limit
+    except (OSError, ValueError):
+        return None
+
+
+@pytest.fixture(autouse=True)
+def _release_compiled_code_near_the_map_limit():
+    """Frees jax's compiled executables when this worker nears the kernel's memory-map limit.
+
+    XLA:CPU keeps every compiled executable's code in memory maps of its own (~900 for one
+    membership compile, measured), and a test worker compiles hundreds of programs. Linux caps a
+    process at vm.max_map_count maps (65,530 by default); past it, the next compile's mmap fails
+    and XLA segfaults inside ``backend_compile_and_load``, which is how the full suite crashed a
+    worker in CI (reproduced by filling the maps by hand). Clearing jax's caches unmaps the
+    code; only tests after it recompile, and no number changes.
+    """
+    yield
+    maps = _mapped_regions()
+    if maps is not None and maps[0] > maps[1] // 2:
+        jax.clear_caches()
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
