@@ -8,6 +8,8 @@ paper's is 50 x 1200), its results folder under ``--out``. Rows:
 * ``faithful``: the paper's GA with our mutation scales (0.1 sites, 0.2 coefficients);
 * ``tuned``: the same GA with the mutation scales divided by 4 (a *tuned* row: the paper gives
   no scales, and smaller steps are what a stalled search asks for);
+* ``shrink``: the faithful GA with both mutation scales shrinking geometrically to a tenth by
+  the last generation (:class:`rfvjax.evolution.MutationSchedule`; a *tuned* row);
 * ``ft``: + Lamarckian Adam on the consequents (every 100 generations, top 5, 20 steps);
 * ``ft-sites``: the same, moving the sites too;
 * ``ft-sites-end``: sites and consequents fine-tuned once, after the last generation
@@ -38,13 +40,13 @@ try:
 except ImportError:  # run as a script from benchmarks/
     from _record import report
 
-ROWS = ("faithful", "tuned", "ft", "ft-sites", "ft-sites-end", "ft-sites-refs", "construction")
+ROWS = ("faithful", "tuned", "shrink", "ft", "ft-sites", "ft-sites-end", "ft-sites-refs", "construction")
 
 
 def _row_settings(name: str, generations: int) -> dict:
     import jax.numpy as jnp
 
-    from rfvjax.evolution import FinetuneConfig, default_params
+    from rfvjax.evolution import FinetuneConfig, MutationSchedule, default_params
 
     if name == "faithful":
         return {}
@@ -52,6 +54,8 @@ def _row_settings(name: str, generations: int) -> dict:
         p = default_params()
         ops = p.ops._replace(sigma_site=jnp.float32(0.025), sigma_coeff=jnp.float32(0.05))
         return {"params": p._replace(ops=ops), "label": "tuned GA (mutation scales 0.025 / 0.05)"}
+    if name == "shrink":
+        return {"schedule": MutationSchedule(final=0.1)}
     if name == "ft":
         return {"finetune": FinetuneConfig()}
     if name == "ft-sites":

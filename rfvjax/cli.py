@@ -136,7 +136,7 @@ def _khepera(args) -> int:
 
 
 def _plant(args) -> int:
-    from rfvjax.evolution import FinetuneConfig
+    from rfvjax.evolution import FinetuneConfig, MutationSchedule
     from rfvjax.experiments import plant
 
     ft = None
@@ -146,7 +146,8 @@ def _plant(args) -> int:
     try:
         plant.run(args.out, runs=args.runs, generations=args.generations, seed=args.seed, pop_size=args.pop_size,
                   chunk=args.chunk, finetune=ft, resume=args.resume, progress=not args.no_progress,
-                  out_of_hull=args.out_of_hull, train_references=args.train_references)
+                  out_of_hull=args.out_of_hull, train_references=args.train_references,
+                  schedule=None if args.shrink_mutation is None else MutationSchedule(args.shrink_mutation))
     except BAD_FILE_ERRORS as e:
         return _fail("plant", e)
     return 0
@@ -385,6 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--train-references", type=int, default=0, metavar="N", choices=range(n_refs + 1),
                     help=f"also train on N other references, 0 to {n_refs} (default 0: the paper's reference alone; "
                          "the table stays the paper reference's RMS)")
+    pl.add_argument("--shrink-mutation", type=float, default=None, metavar="F",
+                    help="tuned GA (beyond the paper): mutation scales shrink geometrically to F times theirs "
+                         "by the last generation, 0 < F <= 1 (default: fixed, as in the paper)")
     ftd = {f.name: f.default for f in dataclasses.fields(FinetuneConfig)}
     ft = pl.add_argument_group("hybrid: Lamarckian fine-tuning with Adam (beyond the paper)")
     ft.add_argument("--finetune", action="store_true", help="enable fine-tuning (of the consequents)")
@@ -473,6 +477,8 @@ def main(argv=None) -> int:
             ap.error("--ft-top cannot exceed --pop-size")
         if args.ft_sites and not args.finetune:
             ap.error("--ft-sites needs --finetune")
+        if args.shrink_mutation is not None and not 0 < args.shrink_mutation <= 1:
+            ap.error("--shrink-mutation must be in (0, 1]")
         _use_all_cores()
         return _plant(args)
     if args.command == "rules":

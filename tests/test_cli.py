@@ -134,8 +134,11 @@ def test_commands_print_no_warp_notice(tmp_path):
     (["khepera", "--conditions", "plain", "plain"], "must not repeat"),
     (["khepera", "--runs", "0"], "--runs must be >= 1"),
     (["khepera", "--conditions", "other"], "invalid choice"),
+    (["plant", "--shrink-mutation", "0"], "--shrink-mutation must be in (0, 1]"),
+    (["plant", "--shrink-mutation", "1.5"], "--shrink-mutation must be in (0, 1]"),
+    (["plant", "--ft-sites"], "--ft-sites needs --finetune"),
 ])
-def test_khepera_command_refuses_bad_arguments(argv, message, capsys):
+def test_commands_refuse_bad_arguments(argv, message, capsys):
     with pytest.raises(SystemExit):
         cli.main(argv)
     assert message in capsys.readouterr().err

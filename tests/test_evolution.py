@@ -11,7 +11,7 @@ from hypothesis import given, settings, strategies as st
 from conftest import assert_same_bits
 from rfvjax import ControllerSpec, delaunay, ordered
 from rfvjax.controller import Controller
-from rfvjax.evolution import GAConfig, checkpoint, default_params, evolve, init, operators as ops
+from rfvjax.evolution import GAConfig, MutationSchedule, checkpoint, default_params, evolve, init, operators as ops
 
 SPEC = ControllerSpec(n_inputs=2, n_outputs=1, n_internal=0, capacity=10)
 PARAMS = default_params()
@@ -221,6 +221,55 @@ def test_checkpoint_resume_is_bit_identical(tmp_path):
     path.write_bytes(b"not a checkpoint")
     with pytest.raises(checkpoint.CheckpointError, match="not a readable checkpoint"):
         evolve(3, fitness1, CFG1, generations=8, chunk=2, progress=False, checkpoint=path, resume=True)
+
+
+def test_mutation_schedule_formula_and_validation():
+    s = MutationSchedule(final=0.25)
+    assert s.factor(0, 8) == 1.0 and s.factor(4, 8) == 0.5 and s.factor(8, 8) == 0.25
+    assert MutationSchedule(1.0).apply(PARAMS, 3, 8) is PARAMS  # the paper's fixed scales: the same arrays
+    half = s.apply(PARAMS, 4, 8)
+    assert float(half.ops.sigma_site) == float(PARAMS.ops.sigma_site) * 0.5
+    assert float(half.ops.sigma_coeff) == float(PARAMS.ops.sigma_coeff) * 0.5
+    assert np.asarray(half.ops.sigma_site).dtype == np.asarray(PARAMS.ops.sigma_site).dtype
+    # Nothing else moves: the rates and the initial coefficient scale.
+    assert_same_bits(half._replace(ops=half.ops._replace(sigma_site=PARAMS.ops.sigma_site,
+                                                         sigma_coeff=PARAMS.ops.sigma_coeff)), PARAMS)
+    assert s.meta() == {"final": 0.25}
+    for bad in (0, -0.1, 1.5, float("nan"), "0.5"):
+        with pytest.raises(ValueError, match="final must be in"):
+            MutationSchedule(final=bad)
+
+
+@pytest.mark.slow
+def test_mutation_schedule_scales_each_chunk_and_resumes(tmp_path):
+    sched = MutationSchedule(final=0.25)  # 4 generations in chunks of 2: factors 1, then 0.5
+    ref, href = evolve(3, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False)
+    same, hsame = evolve(3, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False,
+                         schedule=MutationSchedule(final=1.0))
+    assert_same_bits((same, hsame), (ref, href))  # a factor of 1 is the paper's GA, bit for bit
+    got, hgot = evolve(3, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False, schedule=sched)
+    assert not np.array_equal(np.asarray(got.population.sites), np.asarray(ref.population.sites))
+    # The reference: the fixed-scale GA, stopped after generation 2, its checkpoint's scales
+    # halved by hand, then continued.
+    path = tmp_path / "hand.npz"
+    evolve(3, fitness1, CFG1, generations=2, chunk=2, runs=2, progress=False, checkpoint=path)
+    keys = jax.random.split(jax.random.key(0), 2)
+    bparams = jax.tree.map(lambda a: jnp.broadcast_to(a, (2,) + a.shape), PARAMS)
+    template = (jax.vmap(lambda k: init(k, CFG1, PARAMS))(keys), bparams, keys)
+    carry, done, hist, meta = checkpoint.load(path, template)
+    halved = jax.tree.map(lambda a: jnp.broadcast_to(a, (2,) + a.shape), sched.apply(PARAMS, 2, 4))
+    checkpoint.save(path, (carry[0], halved, carry[2]), done, hist, meta)
+    hand, hhand = evolve(3, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False, checkpoint=path,
+                         resume=True)
+    assert_same_bits((hand, hhand), (got, hgot))
+    # A scheduled run resumes bit-identically, and only with its own schedule.
+    path = tmp_path / "sched.npz"
+    evolve(3, fitness1, CFG1, generations=2, chunk=2, runs=2, progress=False, checkpoint=path, schedule=sched)
+    res, hres = evolve(3, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False, checkpoint=path,
+                       resume=True, schedule=sched)
+    assert_same_bits((res, hres), (got, hgot))
+    with pytest.raises(checkpoint.CheckpointError, match="schedule"):
+        evolve(3, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False, checkpoint=path, resume=True)
 
 
 def test_checkpoint_settings_added_later_default_for_older_files(tmp_path):

@@ -8,7 +8,8 @@ from rfvjax.evolution.evolve import evolve, make_chunk, per_device, shard_runs
 from rfvjax.evolution.finetune import FinetuneConfig, finetune
 from rfvjax.evolution.ga import GAConfig, GAParams, GAState, ask, default_params, init, revise, tell
 from rfvjax.evolution.operators import OperatorParams
+from rfvjax.evolution.schedule import MutationSchedule
 
-__all__ = ["FinetuneConfig", "GAConfig", "GAParams", "GAState", "OperatorParams", "ask", "checkpoint", "default_params",
-           "evolve", "finetune", "init", "make_chunk", "operators", "per_device", "revise", "shard_runs",
-           "tell"]
+__all__ = ["FinetuneConfig", "GAConfig", "GAParams", "GAState", "MutationSchedule", "OperatorParams", "ask",
+           "checkpoint", "default_params", "evolve", "finetune", "init", "make_chunk", "operators", "per_device",
+           "revise", "shard_runs", "tell"]

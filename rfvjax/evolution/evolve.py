@@ -16,6 +16,7 @@ from rfvjax.controller import Controller
 from rfvjax.evolution import checkpoint as ckpt
 from rfvjax.evolution.finetune import FinetuneConfig, finetune
 from rfvjax.evolution.ga import GAConfig, GAParams, ask, default_params, init, revise, tell
+from rfvjax.evolution.schedule import MutationSchedule
 from rfvjax.ordered import first, twice
 
 __all__ = ["evolve", "make_chunk", "make_refine", "per_device", "shard_runs"]
@@ -147,7 +148,8 @@ def shard_runs(carry, devices: int):
 def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig, params: GAParams | None = None,
            generations: int = 100, *, runs: int | None = None, chunk: int = 10, apriori: Controller | None = None,
            checkpoint: str | Path | None = None, resume: bool = False, progress: bool = True, shard: bool = True,
-           finetune: FinetuneConfig | None = None, task: dict | None = None):
+           finetune: FinetuneConfig | None = None, task: dict | None = None,
+           schedule: MutationSchedule | None = None):
     """Runs the GA.
 
     Args:
@@ -170,6 +172,9 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         where it ran (0 elsewhere).
       task: JSON-able settings of the task behind ``fitness_fn`` (its training references, say),
         recorded in the checkpoint: a resume with other settings is refused.
+      schedule: mutation scales that shrink over the run (a tuned GA, see
+        :mod:`rfvjax.evolution.schedule`), applied to ``params`` at the start of every chunk;
+        None keeps them fixed, as the paper does.
 
     Returns:
       (final carry state, history): ``state`` is a :class:`GAState` (with a leading runs axis
@@ -191,15 +196,17 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         carry = (states, bparams, jax.random.split(k_run, runs))
     done, history = 0, {}
     ft_meta = None if finetune is None else finetune.meta()
+    sched_meta = None if schedule is None else schedule.meta()
     meta = {"generations": generations, "runs": runs, "chunk": chunk, "pop_size": config.pop_size, "finetune": ft_meta,
-            "out_of_hull": config.spec.out_of_hull, "task": task}
+            "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta}
     if checkpoint is not None and resume and Path(checkpoint).exists():
         expect = {"chunk": chunk, "runs": runs, "finetune": ft_meta, "pop_size": config.pop_size,
-                  "out_of_hull": config.spec.out_of_hull, "task": task}
+                  "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta}
         # Checkpoints written before the out-of-hull option existed used the one rule there was,
-        # and those written before task settings existed had none.
+        # and those written before task settings or schedules existed had none.
         carry, done, history, _ = ckpt.load(checkpoint, carry, expect=expect,
-                                            missing={"out_of_hull": delaunay.LEGACY_OUT_OF_HULL, "task": None})
+                                            missing={"out_of_hull": delaunay.LEGACY_OUT_OF_HULL, "task": None,
+                                                     "schedule": None})
         history = {k: list(np.moveaxis(v, -1, 0)) for k, v in history.items()}
     devices = _devices(runs, shard)
     carry = shard_runs(carry, devices)
@@ -213,6 +220,11 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         n = min(chunk, generations - done)
         if finetune is not None:  # chunks end where a fine-tuning is due
             n = min(n, finetune.every - done % finetune.every)
+        if schedule is not None:  # this chunk's scales, from the given params and its first generation
+            p = jax.tree.map(jnp.asarray, schedule.apply(params, done, generations))
+            if runs is not None:
+                p = jax.tree.map(lambda a: jnp.broadcast_to(a, (runs,) + a.shape), p)
+            carry = shard_runs((carry[0], p, carry[2]), devices)
         compiled = make_chunk.cache_info().misses
         step = make_chunk(fitness_fn, config, n, runs is not None, devices)
         clock = None

@@ -83,7 +83,8 @@ def table1(summaries, *, benchmark: bool = False) -> str:
 
 def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: int = 0, pop_size: int = 50,
         chunk: int = 20, finetune=None, resume: bool = False, progress: bool = True,
-        out_of_hull: str | None = None, train_references: int = 0, params=None, label: str | None = None) -> dict:
+        out_of_hull: str | None = None, train_references: int = 0, params=None, label: str | None = None,
+        schedule=None) -> dict:
     """Runs the protocol and writes the results folder; returns the summary dict.
 
     The defaults are the paper's protocol (``rfvjax plant`` takes its own from here).
@@ -95,6 +96,8 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
     table's figures stay the paper reference's RMS of each run's best.
     ``params``: the GA's :class:`~rfvjax.evolution.GAParams` (default the faithful ones,
     :func:`rfvjax.evolution.default_params`); ``label`` names the row (default from the options).
+    ``schedule``: a :class:`~rfvjax.evolution.MutationSchedule` (a tuned GA: scales that shrink
+    over the run), or None for the paper's fixed scales.
     """
     from rfvjax.tasks import plant
 
@@ -119,12 +122,14 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
         label = "rfvjax GA" + ("" if finetune is None else " + fine-tuning" + (" (sites)" if finetune.sites else ""))
         if train_references:
             label += f", {1 + train_references} training references"
+        if schedule is not None:
+            label += f", tuned: mutation scales shrinking to {schedule.final:g}x"
     print(f"{label}: {runs} runs x {generations} generations, population {pop_size}, on "
           f"{len(jax.devices())} {jax.devices()[0].platform} device(s); results go to {out.resolve()}")
     state, hist, wall, compile_s = _protocol(out, fitness, config, seed=seed, runs=runs, generations=generations,
                                              chunk=chunk, finetune=finetune, resume=resume, progress=progress,
                                              task={"train_references": train_references} if train_references else None,
-                                             params=params)
+                                             params=params, schedule=schedule)
     train_fit, best_fit, held_fit, i, best, curves = _analyse(spec, state, hist, train_references)
     rules.save(out / "best_rules.json", spec, best, names=NAMES,
                description=f"best of {runs} runs x {generations} generations ({label}); RMS {best_fit[i]:.5f}")
@@ -133,7 +138,8 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
     _diversity_figure(out, label, hist)
     summary = _summary(label, config, finetune, seed=seed, runs=runs, generations=generations, best_fit=best_fit,
                        hist=hist, i=i, best=best, track=track, wall=wall, compile_s=compile_s,
-                       train_fit=train_fit, held_fit=held_fit, train_references=train_references, params=params)
+                       train_fit=train_fit, held_fit=held_fit, train_references=train_references, params=params,
+                       schedule=schedule)
     table = table1([summary]) + "\n"
     atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     atomic_write(out / "table.md", table)
@@ -144,7 +150,8 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
     return summary
 
 
-def _protocol(out, fitness, config, *, seed, runs, generations, chunk, finetune, resume, progress, task, params):
+def _protocol(out, fitness, config, *, seed, runs, generations, chunk, finetune, resume, progress, task, params,
+              schedule):
     """The GA runs, checkpointed in ``out``: (final state, history, wall seconds, compile seconds)."""
     from rfvjax.evolution import evolve
 
@@ -152,7 +159,7 @@ def _protocol(out, fitness, config, *, seed, runs, generations, chunk, finetune,
     t0 = time.perf_counter()
     state, hist = evolve(seed, fitness, config, params, generations=generations, runs=runs, chunk=chunk,
                          checkpoint=out / "checkpoint.npz", resume=resume, progress=progress, finetune=finetune,
-                         task=task)
+                         task=task, schedule=schedule)
     return state, hist, time.perf_counter() - t0, compile_s()
 
 
@@ -257,7 +264,7 @@ def _diversity_figure(out, label, hist) -> None:
 
 
 def _summary(label, config, finetune, *, seed, runs, generations, best_fit, hist, i, best, track, wall,
-             compile_s, train_fit, held_fit, train_references, params) -> dict:
+             compile_s, train_fit, held_fit, train_references, params, schedule) -> dict:
     from rfvjax.tasks import plant
 
     return {
@@ -266,13 +273,19 @@ def _summary(label, config, finetune, *, seed, runs, generations, best_fit, hist
                      **ga_settings(config, params), "rules": [plant.MIN_RULES, plant.CAPACITY],
                      "inputs": NAMES["input_names"], "input_bounds": list(plant.BOUNDS), "horizon": plant.T,
                      "train_references": [{k: list(v) for k, v in e.items()} for e in
-                                          plant.TRAINING_EXCITATIONS[:train_references]]},
+                                          plant.TRAINING_EXCITATIONS[:train_references]],
+                     "mutation_schedule": None if schedule is None else schedule.meta()},
         "finetune": None if finetune is None else dataclasses.asdict(finetune),
         "rms": _rms_stats(best_fit),  # each run's best on the paper's reference
         "rms_per_run": best_fit.tolist(),
         "training_fitness_per_run": train_fit.tolist(),  # RMS over every training reference
         "rms_held_out": _rms_stats(held_fit),
         "rms_held_out_per_run": held_fit.tolist(),
+        # Each run's best training fitness before the fine-tuning after the last generation (the
+        # history ends before it): with fine-tuning at the end only, the GA's own result, so
+        # one run gives both rows.
+        "training_fitness_before_final_finetune": None if finetune is None else
+        _rms_stats(np.min(np.asarray(hist["best"], np.float64), axis=1)),
         # The initial populations' best training fitness (the paper reference's RMS without
         # training references): what evolution starts from.
         "rms_generation0": _rms_stats(np.asarray(hist["best"])[:, 0]),
