@@ -2,7 +2,10 @@
 
 (a) cold: 10,000 queries of one site set (K=32, n=6), inside its hull, under the least-virtual rule
 (scipy's Delaunay(sites) is its oracle);
-(b) warm: 50 site sets x 2,000 sequential queries along a smooth random trajectory each.
+(b) warm: 50 site sets x 2,000 sequential queries along a smooth random trajectory each;
+(c) prepared: the site set of (a) made ready once (``delaunay.prepare``; scipy: its Delaunay
+build), then the queries of (a) (``delaunay.query``; scipy: find_simplex + barycentric
+coordinates on the prebuilt triangulation), timed apart.
 SciPy path: Delaunay build per site set + find_simplex + barycentric coordinates in NumPy.
 Compile time is reported apart; times are medians of repeats. Appends the table to
 benchmarks/RESULTS.md unless --no-record.
@@ -18,8 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfvjax.delaunay import membership, membership_trajectory
-from rfvjax.testing import scipy_membership
+from rfvjax.delaunay import membership, membership_trajectory, prepare, query
+from rfvjax.testing import scipy_membership, scipy_query
 
 try:  # run as a script or as a module
     from benchmarks._record import report, table
@@ -63,6 +66,21 @@ def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0):
     t_cold_sp = _time(lambda: scipy_membership(sites, xq), repeats)
     err = float(np.nanmax(np.abs(np.asarray(cold(s_j, a_j, x_j)) - scipy_membership(sites, xq))))
 
+    # (c) Prepared once, queried many times; both sides timed apart.
+    from scipy.spatial import Delaunay
+
+    prep = functools.partial(prepare, out_of_hull="least-virtual")
+    t0 = time.perf_counter()
+    rb = jax.block_until_ready(prep(s_j, a_j))
+    jax.block_until_ready(query(rb, x_j))
+    prep_compile = time.perf_counter() - t0
+    t_prep = _time(lambda: prep(s_j, a_j), repeats)
+    t_prep_sp = _time(lambda: Delaunay(sites), repeats)
+    t_query = _time(lambda: query(rb, x_j), repeats)
+    tri = Delaunay(sites)
+    t_query_sp = _time(lambda: scipy_query(tri, xq), repeats)
+    err_q = float(np.nanmax(np.abs(np.asarray(query(rb, x_j)) - scipy_query(tri, xq)[0])))
+
     pop = rng.random((P, K, n))
     xs = smooth_trajectories(rng, pop, T)
     p_j, xs_j = jnp.asarray(pop, dtype), jnp.asarray(xs, dtype)
@@ -83,6 +101,10 @@ def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0):
          f"{t_cold_sp / t_cold:.2f}x", f"{cold_compile:.1f}", f"max |err| {err:.1e}"],
         ["(b) warm rollouts", f"{P} sets x {T:,} steps", f"{P * T / t_warm:,.0f}", f"{P * T / t_warm_sp:,.0f}",
          f"{t_warm_sp / t_warm:.2f}x", f"{warm_compile:.1f}", f"{pivots:.2f} pivots/step"],
+        ["(c) prepared: preparation", "1 site set", f"{t_prep * 1e3:.1f} ms", f"{t_prep_sp * 1e3:.1f} ms",
+         f"{t_prep_sp / t_prep:.2f}x", f"{prep_compile:.1f}", "times, not rates; compile covers (c)"],
+        ["(c) prepared: queries", f"{Q:,} queries", f"{Q / t_query:,.0f}", f"{Q / t_query_sp:,.0f}",
+         f"{t_query_sp / t_query:.2f}x", "", f"max |err| {err_q:.1e}"],
     ]
     header = ["case", "size", "rfvjax memberships/s", "scipy memberships/s", "speed-up", "compile s", "note"]
     return header, rows, dict(K=K, n=n, dtype="float32", repeats=repeats)

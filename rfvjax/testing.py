@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["scipy_membership", "scipy_membership_and_simplex", "scipy_large_simplex_membership", "python_closed_loop"]
+__all__ = ["scipy_membership", "scipy_membership_and_simplex", "scipy_query", "scipy_large_simplex_membership",
+           "python_closed_loop"]
 
 
 def scipy_membership(sites: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -25,8 +26,13 @@ def scipy_membership_and_simplex(sites: np.ndarray, x: np.ndarray):
     """(memberships (Q, K), scipy's simplex index per query, -1 outside the hull)."""
     from scipy.spatial import Delaunay
 
-    K, n = sites.shape
-    tri = Delaunay(sites)
+    return scipy_query(Delaunay(sites), x)
+
+
+def scipy_query(tri, x: np.ndarray):
+    """:func:`scipy_membership_and_simplex` on a prebuilt ``scipy.spatial.Delaunay`` of the
+    sites: the baseline of a rule base prepared once and queried many times."""
+    K, n = tri.points.shape
     s = tri.find_simplex(x)
     T = tri.transform[s]
     b = np.einsum("qij,qj->qi", T[:, :n, :], x - T[:, n, :])

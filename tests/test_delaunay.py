@@ -390,6 +390,15 @@ def test_bad_input_raises_clear_errors():
         membership(s.at[0, 0].set(2.0), jnp.ones(4, bool), jnp.zeros(2))
     with pytest.raises(ValueError, match=r"sites must have shape \(K, n\)"):
         membership(jnp.zeros(4), jnp.ones(4, bool), jnp.zeros(2))
+    # The prepared API checks the same, and what it is handed.
+    with pytest.raises(ValueError, match="active must have shape"):
+        delaunay.prepare(s, jnp.ones(3, bool))
+    with pytest.raises(ValueError, match="unit cube"):
+        delaunay.prepare(s.at[0, 0].set(2.0), jnp.ones(4, bool))
+    with pytest.raises(ValueError, match="out_of_hull"):
+        delaunay.prepare(s, jnp.ones(4, bool), out_of_hull="nearest")
+    with pytest.raises(TypeError, match="rfvjax.delaunay.prepare"):
+        delaunay.query((s, jnp.ones(4, bool)), jnp.zeros(2))
 
 
 @pytest.mark.slow
@@ -424,3 +433,35 @@ def test_batched_queries_equal_queries_one_at_a_time_bit_for_bit(x64):
         per_query = jax.jit(jax.vmap(lambda q: membership(sites, active, q)))(x)
         np.testing.assert_array_equal(np.asarray(per_query), np.asarray(mu))
         np.testing.assert_array_equal(np.asarray(_info(sites, active, x[::-1])[0]), np.asarray(mu)[::-1])
+
+
+@pytest.mark.slow
+def test_prepared_queries_equal_membership_bit_for_bit():
+    """prepare once, query many times: membership's bits, for batches (chunked too), a lone
+    query and a population of rule bases under vmap."""
+    rng = np.random.default_rng(7)
+    sites, active = _padded(rng.random((12, 3)), cap=16)
+    sites, active = jnp.asarray(sites, jnp.float32), jnp.asarray(active)
+    x = jnp.asarray(np.concatenate([rng.random((30, 3)), _inside_queries(rng, np.asarray(sites[:12]), 30)]),
+                    jnp.float32)
+    rb = delaunay.prepare(sites, active)
+    mu = np.asarray(membership(sites, active, x, chunk=16))  # 60 queries in chunks of 16: lax.map
+    np.testing.assert_array_equal(np.asarray(delaunay.query(rb, x, chunk=16)), mu)
+    np.testing.assert_array_equal(np.asarray(delaunay.query(rb, x[5])), mu[5])  # a lone query
+    got, info = delaunay.query_info(rb, x.reshape(6, 10, 3), chunk=16)
+    assert got.shape == (6, 10, 16) and info.converged.shape == (6, 10) and bool(info.converged.all())
+    np.testing.assert_array_equal(np.asarray(got).reshape(60, 16), mu)
+    with pytest.raises(ValueError, match=r"x must have shape \(\.\.\., 3\)"):
+        delaunay.query(rb, jnp.zeros(2))
+    with pytest.raises(ValueError, match="NaN"):
+        delaunay.query(rb, jnp.array([0.1, jnp.nan, 0.2]))
+    # A population of rule bases, prepared and queried under vmap.
+    pop = jnp.asarray(rng.random((3, 16, 3)), jnp.float32)
+    act = jnp.asarray(np.arange(16) < np.array([[5], [9], [16]]))
+    rbs = jax.vmap(delaunay.prepare)(pop, act)
+    with pytest.raises(ValueError, match="vmap"):
+        delaunay.query(rbs, x)
+    mus = jax.vmap(lambda r: delaunay.query(r, x, chunk=16))(rbs)
+    for p in range(3):
+        np.testing.assert_array_equal(np.asarray(mus[p]), np.asarray(membership(pop[p], act[p], x, chunk=16)))
+    assert np.all(np.asarray(mus)[~np.broadcast_to(np.asarray(act)[:, None], mus.shape)] == 0)

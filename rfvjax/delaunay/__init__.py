@@ -72,7 +72,8 @@ under vmap), :mod:`~rfvjax.delaunay.anchors` (cold queries), :mod:`~rfvjax.delau
 """
 
 from rfvjax.delaunay.anchors import Anchors, build_anchors, solve_from_anchors
-from rfvjax.delaunay.api import membership, membership_info, membership_trajectory, outside_hull
+from rfvjax.delaunay.api import (Prepared, membership, membership_info, membership_trajectory, outside_hull, prepare,
+                                query, query_info)
 from rfvjax.delaunay.basis import refactor
 from rfvjax.delaunay.lp import (DEFAULT_OUT_OF_HULL, LEGACY_OUT_OF_HULL, OUT_OF_HULL, Info, LPState, SiteSet, build,
                                check_out_of_hull)
@@ -101,6 +102,10 @@ __all__ = [
     "solve_dual_batch",
     "membership",
     "membership_info",
+    "Prepared",
+    "prepare",
+    "query",
+    "query_info",
     "membership_trajectory",
     "outside_hull",
     "track",

@@ -8,14 +8,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfvjax.delaunay.anchors import build_anchors, solve_chunk
-from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, build, check_out_of_hull, rhs
+from typing import NamedTuple
+
+from rfvjax.delaunay.anchors import Anchors, build_anchors, solve_chunk
+from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, SiteSet, build, check_out_of_hull, rhs
 from rfvjax.delaunay.readout import weights
 from rfvjax.delaunay.simplex import solve_primal
 from rfvjax.delaunay.tracking import track
 from rfvjax.ordered import first, fsum, matvec, twice
 
-__all__ = ["membership", "membership_info", "membership_trajectory", "outside_hull"]
+__all__ = ["Prepared", "membership", "membership_info", "membership_trajectory", "outside_hull", "prepare", "query",
+           "query_info"]
+
+
+class Prepared(NamedTuple):
+    """A rule base's sites made ready for many queries: :func:`prepare` once, then :func:`query`.
+
+    What :func:`membership` builds on every call (the LP's data and one solved anchor query per
+    site, the warm starts of cold queries), kept. A pytree of arrays: it passes through
+    ``jax.jit`` and ``jax.vmap`` (a population of rule bases prepared at once).
+    """
+
+    ss: SiteSet
+    anchors: Anchors
 
 def membership_info(sites, active, x, *, chunk: int = 1024, out_of_hull: str = DEFAULT_OUT_OF_HULL):
     """Like :func:`membership`, also returning :class:`Info` (convergence flag, pivot counts)."""
@@ -30,7 +45,17 @@ def membership_info(sites, active, x, *, chunk: int = 1024, out_of_hull: str = D
 def _membership_info(sites, active, x, chunk, out_of_hull, outside=False):
     # Jitted here so that eager callers compile once per shape; inside a caller's jit it inlines.
     # ``outside`` reads the virtual weight off the optimal basis instead of the memberships.
-    n = sites.shape[1]
+    return _solve_queries(_prepare(sites, active, out_of_hull), x, chunk, outside)
+
+
+def _prepare(sites, active, out_of_hull) -> Prepared:
+    ss = build(sites, active, out_of_hull)
+    return Prepared(ss, build_anchors(ss, sites, active))
+
+
+def _solve_queries(prepared: Prepared, x, chunk, outside=False):
+    ss, anchors = prepared
+    n = ss.A.shape[0] - 1
     batch = x.shape[:-1]
     flat = x.reshape((-1, n))
     read = _virtual_weight if outside else weights
@@ -44,10 +69,8 @@ def _membership_info(sites, active, x, chunk, out_of_hull, outside=False):
         # A batch of one is squeezed away and compiled with other fusions (fused multiply-adds
         # round differently): a lone query is solved as two, so that it gets the bits it gets
         # in any batch.
-        mu, info = first(_membership_info(sites, active, twice(flat), chunk, out_of_hull, outside))
+        mu, info = first(_solve_queries(prepared, twice(flat), chunk, outside))
         return mu.reshape(batch + mu.shape[1:]), Info(info.converged.reshape(batch), info.pivots.reshape(batch))
-    ss = build(sites, active, out_of_hull)
-    anchors = build_anchors(ss, sites, active)
     if Q > chunk:
         pad = (-Q) % chunk
         padded = jnp.concatenate([flat, jnp.broadcast_to(flat[-1:], (pad, n))]) if pad else flat
@@ -114,10 +137,60 @@ def membership(sites, active, x, *, chunk: int = 1024, out_of_hull: str = DEFAUL
     return membership_info(sites, active, x, chunk=chunk, out_of_hull=out_of_hull)[0]
 
 
+def prepare(sites, active, *, out_of_hull: str = DEFAULT_OUT_OF_HULL) -> Prepared:
+    """Makes a rule base's sites ready for many :func:`query` calls (checked like
+    :func:`membership`'s). ``query(prepare(sites, active), x)`` gives :func:`membership`'s
+    memberships bit for bit; preparing once saves its per-call cost (a cold solve per site).
+
+    Example:
+      >>> import jax.numpy as jnp
+      >>> rb = prepare(jnp.array([[0., 0.], [1., 0.], [0., 1.], [1., 1.]]), jnp.ones(4, bool))
+      >>> [round(float(v), 2) for v in query(rb, jnp.array([0.25, 0.25]))]
+      [0.5, 0.25, 0.25, 0.0]
+    """
+    check_out_of_hull(out_of_hull)
+    sites, active, _ = _check(sites, active, None)
+    return _prepare_jit(sites, active, out_of_hull)
+
+
+_prepare_jit = jax.jit(_prepare, static_argnums=2)
+
+
+def query_info(prepared: Prepared, x, *, chunk: int = 1024):
+    """Like :func:`query`, also returning :class:`Info` (convergence flag, pivot counts)."""
+    if not isinstance(prepared, Prepared):
+        raise TypeError(f"prepared must come from rfvjax.delaunay.prepare, got {type(prepared).__name__}")
+    if not isinstance(chunk, (int, np.integer)) or chunk < 2:
+        raise ValueError(f"chunk must be an int >= 2, got {chunk!r}")
+    dtype, n = prepared.ss.A.dtype, prepared.ss.A.shape[-2] - 1
+    if prepared.ss.A.ndim != 2:
+        raise ValueError("prepared holds a batch of rule bases: query them under jax.vmap")
+    concrete = not isinstance(x, jax.core.Tracer)
+    raw, x = x, jnp.asarray(x, dtype)
+    if x.ndim < 1 or x.shape[-1] != n:
+        raise ValueError(f"x must have shape (..., {n}) to match the prepared sites, got {x.shape}")
+    if concrete and not np.all(np.isfinite(np.asarray(raw, np.float64))):
+        raise ValueError("x contains NaN or inf")
+    return _query_info(prepared, x, chunk)
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _query_info(prepared, x, chunk):
+    return _solve_queries(prepared, x, chunk)
+
+
+def query(prepared: Prepared, x, *, chunk: int = 1024):
+    """Memberships (..., K) of queries ``x`` (..., n) in a rule base made ready by
+    :func:`prepare`: :func:`membership`'s, bit for bit, without rebuilding per call."""
+    return query_info(prepared, x, chunk=chunk)[0]
+
+
 def _check(sites, active, x):
     """Shape, dtype and finiteness checks at the public API (value checks outside jit only)."""
     # Values are checked only for concrete inputs, decided before any jnp call: inside a trace
     # even jnp ops on constants give tracers.
+    no_x = x is None  # prepare(): sites alone
+    x = np.zeros((1, np.shape(sites)[-1] if np.ndim(sites) else 1)) if no_x else x
     concrete = {name: not isinstance(v, jax.core.Tracer) for name, v in (("sites", sites), ("x", x))}
     raw = {"sites": sites, "x": x}
     sites = jnp.asarray(sites)
