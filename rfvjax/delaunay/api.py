@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from typing import NamedTuple
 
 from rfvjax.delaunay.anchors import Anchors, build_anchors, solve_chunk
 from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, SiteSet, build, check_out_of_hull, rhs
@@ -162,15 +161,10 @@ def query_info(prepared: Prepared, x, *, chunk: int = 1024):
         raise TypeError(f"prepared must come from rfvjax.delaunay.prepare, got {type(prepared).__name__}")
     if not isinstance(chunk, (int, np.integer)) or chunk < 2:
         raise ValueError(f"chunk must be an int >= 2, got {chunk!r}")
-    dtype, n = prepared.ss.A.dtype, prepared.ss.A.shape[-2] - 1
     if prepared.ss.A.ndim != 2:
         raise ValueError("prepared holds a batch of rule bases: query them under jax.vmap")
-    concrete = not isinstance(x, jax.core.Tracer)
-    raw, x = x, jnp.asarray(x, dtype)
-    if x.ndim < 1 or x.shape[-1] != n:
-        raise ValueError(f"x must have shape (..., {n}) to match the prepared sites, got {x.shape}")
-    if concrete and not np.all(np.isfinite(np.asarray(raw, np.float64))):
-        raise ValueError("x contains NaN or inf")
+    x, values = _queries(x, prepared.ss.A.shape[0] - 1, prepared.ss.A.dtype, "the prepared sites")
+    _finite("x", values)
     return _query_info(prepared, x, chunk)
 
 
@@ -186,17 +180,14 @@ def query(prepared: Prepared, x, *, chunk: int = 1024):
 
 
 def _check(sites, active, x):
-    """Shape, dtype and finiteness checks at the public API (value checks outside jit only)."""
+    """Shape, dtype and finiteness checks at the public API (value checks outside jit only);
+    ``x`` None checks the sites alone (:func:`prepare`)."""
     # Values are checked only for concrete inputs, decided before any jnp call: inside a trace
     # even jnp ops on constants give tracers.
-    no_x = x is None  # prepare(): sites alone
-    x = np.zeros((1, np.shape(sites)[-1] if np.ndim(sites) else 1)) if no_x else x
-    concrete = {name: not isinstance(v, jax.core.Tracer) for name, v in (("sites", sites), ("x", x))}
-    raw = {"sites": sites, "x": x}
+    site_values = None if isinstance(sites, jax.core.Tracer) else np.asarray(sites, np.float64)
     sites = jnp.asarray(sites)
     if not jnp.issubdtype(sites.dtype, jnp.floating):
         sites = sites.astype(jnp.result_type(float))
-    x = jnp.asarray(x, sites.dtype)
     active = jnp.asarray(active)
     if sites.ndim != 2:
         raise ValueError(f"sites must have shape (K, n), got {sites.shape}")
@@ -205,16 +196,27 @@ def _check(sites, active, x):
         raise ValueError(f"sites must have shape (K, n) with K, n >= 1, got {sites.shape}")
     if active.shape != (K,):
         raise ValueError(f"active must have shape ({K},) to match sites {sites.shape}, got {active.shape}")
-    if x.ndim < 1 or x.shape[-1] != n:
-        raise ValueError(f"x must have shape (..., {n}) to match sites {sites.shape}, got {x.shape}")
-    for name in ("sites", "x"):
-        if concrete[name] and not np.all(np.isfinite(np.asarray(raw[name], np.float64))):
-            raise ValueError(f"{name} contains NaN or inf")
-    if concrete["sites"]:
-        s = np.asarray(raw["sites"], np.float64)
-        if np.any((s < 0) | (s > 1)):
-            raise ValueError("sites must lie in the unit cube [0, 1]^n (normalise inputs first)")
+    x, x_values = (None, None) if x is None else _queries(x, n, sites.dtype, f"sites {sites.shape}")
+    _finite("sites", site_values)
+    _finite("x", x_values)
+    if site_values is not None and np.any((site_values < 0) | (site_values > 1)):
+        raise ValueError("sites must lie in the unit cube [0, 1]^n (normalise inputs first)")
     return sites, active.astype(bool), x
+
+
+def _queries(x, n, dtype, against):
+    """Queries as a (..., n) array of ``dtype``, and their values as float64 NumPy when they
+    are concrete (None inside a trace), for :func:`_finite`."""
+    values = None if isinstance(x, jax.core.Tracer) else np.asarray(x, np.float64)
+    x = jnp.asarray(x, dtype)
+    if x.ndim < 1 or x.shape[-1] != n:
+        raise ValueError(f"x must have shape (..., {n}) to match {against}, got {x.shape}")
+    return x, values
+
+
+def _finite(name, values):
+    if values is not None and not np.all(np.isfinite(values)):
+        raise ValueError(f"{name} contains NaN or inf")
 
 
 def membership_trajectory(sites, active, xs, *, block: int = 32, out_of_hull: str = DEFAULT_OUT_OF_HULL):
