@@ -188,12 +188,15 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
     params = default_params() if params is None else params
     key = _key(key)
     k_init, k_run = jax.random.split(key)
+
+    def per_run(p):  # the carry's params: one copy per run when runs are batched
+        return p if runs is None else jax.tree.map(lambda a: jnp.broadcast_to(a, (runs,) + a.shape), p)
+
     if runs is None:
         carry = (init(k_init, config, params, apriori), params, k_run)
     else:
         states = jax.vmap(lambda k: init(k, config, params, apriori))(jax.random.split(k_init, runs))
-        bparams = jax.tree.map(lambda a: jnp.broadcast_to(a, (runs,) + a.shape), params)
-        carry = (states, bparams, jax.random.split(k_run, runs))
+        carry = (states, per_run(params), jax.random.split(k_run, runs))
     done, history = 0, {}
     ft_meta = None if finetune is None else finetune.meta()
     sched_meta = None if schedule is None else schedule.meta()
@@ -221,9 +224,7 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         if finetune is not None:  # chunks end where a fine-tuning is due
             n = min(n, finetune.every - done % finetune.every)
         if schedule is not None:  # this chunk's scales, from the given params and its first generation
-            p = jax.tree.map(jnp.asarray, schedule.apply(params, done, generations))
-            if runs is not None:
-                p = jax.tree.map(lambda a: jnp.broadcast_to(a, (runs,) + a.shape), p)
+            p = per_run(jax.tree.map(jnp.asarray, schedule.apply(params, done, generations)))
             carry = shard_runs((carry[0], p, carry[2]), devices)
         compiled = make_chunk.cache_info().misses
         step = make_chunk(fitness_fn, config, n, runs is not None, devices)
