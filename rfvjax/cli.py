@@ -129,7 +129,7 @@ def _khepera(args) -> int:
                     generations=args.generations or protocol["generations"], seed=args.seed, pop_size=args.pop_size,
                     chunk=args.chunk, apriori=args.apriori, conditions=args.conditions, steps=args.steps,
                     eval_steps=args.eval_steps, resume=args.resume, progress=not args.no_progress, arena=args.arena,
-                    out_of_hull=args.out_of_hull)
+                    out_of_hull=args.out_of_hull, sensor_noise=args.sensor_noise)
     except BAD_FILE_ERRORS as e:
         return _fail("khepera", e)
     return 0
@@ -324,6 +324,21 @@ def _defaults(fn) -> dict:
     return {k: p.default for k, p in inspect.signature(fn).parameters.items() if p.default is not p.empty}
 
 
+def _unit_fraction(name):
+    """An argparse type: a number in [0, 1)."""
+
+    def parse(v):
+        try:
+            x = float(v)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {v!r}") from None
+        if not 0 <= x < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be in [0, 1), got {x}")
+        return x
+
+    return parse
+
+
 def _positive(name, cast=int):
     """An argparse type: a number of type ``cast`` that must be positive (>= 1 for ints)."""
     what = "an integer" if cast is int else "a number"
@@ -438,6 +453,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"paper: 19 cm corridors, arrival ends the trial; htree: the harder 12 cm H-tree "
                          f"(default: {kh_run['arena']})")
     _out_of_hull_option(kh)
+    kh.add_argument("--sensor-noise", type=_unit_fraction("--sensor-noise"), default=kh_run["sensor_noise"],
+                    metavar="STD",
+                    help="evolve under Gaussian noise of this std on every normalised sensor reading, one frozen "
+                         "realisation per training scenario (default 0: none, the paper states none); the bests "
+                         "are also re-evaluated without it")
     ru = sub.add_parser("rules", help="print a rule base as if-then text; with --trajectory, how much each rule fires",
                         description="Prints the rules of a rule file (or of the best controllers of an `rfvjax "
                                     "khepera` results folder) as if-then text with the input and output names. "

@@ -32,7 +32,7 @@ def test_defaults_come_from_the_experiments():
     ft = FinetuneConfig()
     assert (pl.ft_every, pl.ft_steps, pl.ft_top, pl.ft_lr) == (ft.every, ft.steps, ft.top, ft.learning_rate)
     kh, want = ap.parse_args(["khepera"]), _defaults(khepera.run)
-    for k in ("pop_size", "seed", "chunk", "steps", "eval_steps", "out"):
+    for k in ("pop_size", "seed", "chunk", "steps", "eval_steps", "out", "sensor_noise"):
         assert getattr(kh, k) == want[k], k
     assert kh.conditions == list(want["conditions"])
     assert want["runs"] == khepera.REDUCED["runs"] and want["generations"] == khepera.REDUCED["generations"]
@@ -137,6 +137,9 @@ def test_commands_print_no_warp_notice(tmp_path):
     (["plant", "--shrink-mutation", "0"], "--shrink-mutation must be in (0, 1]"),
     (["plant", "--shrink-mutation", "1.5"], "--shrink-mutation must be in (0, 1]"),
     (["plant", "--ft-sites"], "--ft-sites needs --finetune"),
+    (["khepera", "--sensor-noise", "-0.1"], "--sensor-noise must be in [0, 1)"),
+    (["khepera", "--sensor-noise", "nan"], "--sensor-noise must be in [0, 1)"),
+    (["khepera", "--sensor-noise", "lots"], "--sensor-noise must be a number"),
 ])
 def test_commands_refuse_bad_arguments(argv, message, capsys):
     with pytest.raises(SystemExit):
@@ -150,6 +153,8 @@ def test_khepera_command_reports_a_bad_rule_file(tmp_path, capsys):
     assert "missing key 'spec'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="conditions must be distinct names"):
         khepera.run(tmp_path / "o", conditions=("plain", "tuned"))
+    with pytest.raises(ValueError, match=r"sensor_noise must be in \[0, 1\)"):
+        khepera.run(tmp_path / "o", sensor_noise=1.0)
 
 @pytest.mark.slow
 def test_demo_writes_figures(tmp_path, capsys):

@@ -76,6 +76,20 @@ def test_table2_experiment_layout():
                        "| | | |")
     assert rows[8] == ("| upper bound on this arena (full speed along the route, no proximity penalty) | | 0.8296 | "
                        "0.8296 | | | | | |")
+    # Evolved under frozen sensor noise: the rows say so, and each condition gets a noise-free row.
+    noisy = {**cond, "fitness_noise_free": {"mean": 0.15, "best": 0.2, "var": 0.0004}}
+    s = {**s, "protocol": {**s["protocol"], "arena": "paper", "sensor_noise": 0.02},
+         "conditions": {"apriori": noisy}}
+    rows = khepera.table2([s]).splitlines()
+    assert rows[4].startswith("| **rfvjax RFV + a-priori (paper arena, evolved under sensor noise 0.02)** | 3 x 5 |")
+    assert rows[6] == ("| rfvjax RFV + a-priori (paper arena, evolved under sensor noise 0.02), each run's best "
+                       "without the noise it evolved under | 3 x 5 | 0.1500 | 0.2000 | 0.0004 | 0.0200 | | | |")
+    rows = khepera.table2([s], benchmark=True).splitlines()
+    assert [r.split(" |")[0] for r in rows[4:7]] == [
+        "| rfvjax RFV + a-priori (paper arena, evolved under sensor noise 0.02)",
+        "| rfvjax RFV + a-priori (paper arena, evolved under sensor noise 0.02), each run's best re-evaluated alone",
+        "| rfvjax RFV + a-priori (paper arena, evolved under sensor noise 0.02), each run's best without the noise it "
+        "evolved under"]
 
 
 SPEC = ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=4)
@@ -127,3 +141,42 @@ def test_protocol_table_puts_our_rows_next_to_the_papers(tmp_path):
                        "| 0.0447 |  |  |  |  |")
     assert rows[6].startswith("| rfvjax RFV + a-priori |") and rows[6].endswith("| 1.0 |")
     assert "| 0.8296 |" in rows[7]
+
+
+def test_compare_against_scipy_and_a_plain_bootstrap():
+    from scipy import stats as sps
+
+    a, b = np.array([0.2, 0.25, 0.3, 0.22, 0.27]), np.array([0.3, 0.35, 0.33, 0.4, 0.31, 0.36])
+    c = common.compare(a, b, n_boot=2000, seed=3)
+    assert c["p_mann_whitney"] == pytest.approx(sps.mannwhitneyu(b, a).pvalue)
+    assert c["p_b_greater"] == pytest.approx(sps.mannwhitneyu(b, a, alternative="greater").pvalue)
+    assert c["p_b_greater"] < 0.01 and c["mean_diff"] == pytest.approx(b.mean() - a.mean())
+    # The intervals are those of a bootstrap written out by hand with the same generator.
+    rng = np.random.default_rng(3)
+    ra, rb = a[rng.integers(0, 5, (2000, 5))], b[rng.integers(0, 6, (2000, 6))]
+    np.testing.assert_allclose(c["mean_diff_ci95"], np.percentile(rb.mean(1) - ra.mean(1), [2.5, 97.5]))
+    np.testing.assert_allclose(c["std_diff_ci95"], np.percentile(rb.std(1) - ra.std(1), [2.5, 97.5]))
+    assert c["mean_diff_ci95"][0] > 0 and c == common.compare(a, b, n_boot=2000, seed=3)  # reproducible
+    line = khepera.comparison_line(c)
+    assert line.startswith("RFV + a-priori against RFV (6 and 5 runs): mean difference +0.0937 (bootstrap 95% interval "
+                           "[+0.0")
+    with pytest.raises(ValueError, match=">= 2 runs"):
+        common.compare(a[:1], b)
+
+
+@pytest.mark.slow
+def test_khepera_run_under_frozen_sensor_noise(tmp_path):
+    kw = dict(runs=2, generations=1, pop_size=2, chunk=1, steps=5, eval_steps=5, progress=False)
+    s = khepera.run(tmp_path, sensor_noise=0.05, **kw)
+    assert s["protocol"]["sensor_noise"] == 0.05
+    for r in s["conditions"].values():
+        assert r["alone_equals_ga"] and len(r["fitness_noise_free_per_run"]) == 2
+        assert set(r["fitness_noise_free"]) >= {"mean", "best", "std"}
+    assert s["comparison"]["n"] == [2, 2] and 0 <= s["comparison"]["p_mann_whitney"] <= 1
+    table = (tmp_path / "table.md").read_text()
+    assert "evolved under sensor noise 0.05" in table and "without the noise it evolved under" in table
+    assert "Mann-Whitney U two-sided p =" in table
+    assert json.loads((tmp_path / "summary.json").read_text())["comparison"] == s["comparison"]
+    # The noise is part of the task the checkpoints belong to: resuming with another is refused.
+    with pytest.raises(ValueError, match="task"):
+        khepera.run(tmp_path, sensor_noise=0.0, resume=True, **kw)

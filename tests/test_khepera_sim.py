@@ -192,8 +192,15 @@ def test_noise_needs_a_key_and_is_reproducible():
     pop = _controllers()
     with pytest.raises(ValueError, match="explicit key"):
         sim.evaluate(WORLD2, SPEC, pop, noisy)
-    with pytest.raises(ValueError, match="noise-free"):
+    with pytest.raises(ValueError, match="needs key="):
         sim.fitness_fn(WORLD2, SPEC, noisy)
+    # With a key: frozen noise, the same realisation on every call, and the one evaluate() gets.
+    frozen = jax.jit(sim.fitness_fn(WORLD2, SPEC, noisy, key=jax.random.key(3)))
+    fa = np.asarray(frozen(pop))
+    np.testing.assert_array_equal(fa, np.asarray(frozen(pop)))
+    np.testing.assert_array_equal(fa, np.asarray(jax.jit(lambda p: sim.evaluate(WORLD2, SPEC, p, noisy,
+                                                                                   jax.random.key(3)).fitness)(pop)))
+    assert not np.array_equal(fa, np.asarray(jax.jit(sim.fitness_fn(WORLD2, SPEC, sim.TaskConfig(steps=80)))(pop)))
     f = jax.jit(lambda key: sim.run_policy(WORLD2, policies.braitenberg, policies.MEMORY0, noisy, key)[0])
     a, b, c = f(jax.random.key(1)), f(jax.random.key(1)), f(jax.random.key(2))
     np.testing.assert_array_equal(a, b)

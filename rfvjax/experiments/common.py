@@ -38,6 +38,30 @@ def stats(x, *, maximize: bool) -> dict:
             "var": float(x.var()), "std": float(x.std())}
 
 
+def compare(a, b, *, n_boot: int = 10_000, seed: int = 0) -> dict:
+    """Is ``b`` (one value per run) above ``a``, and steadier? For small numbers of runs (the
+    paper's ten): a two-sided Mann-Whitney U test (``p_mann_whitney``; ``p_b_greater``, the
+    one-sided p for "b above a") and bootstrap 95% percentile intervals (runs resampled with
+    replacement, ``n_boot`` times, from a fixed ``seed``, so a summary is reproducible) of each
+    mean, of the difference of means b - a and of the difference of standard deviations.
+    """
+    from scipy import stats as sps
+
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.ndim != 1 or b.ndim != 1 or len(a) < 2 or len(b) < 2:
+        raise ValueError(f"compare needs two 1-D samples of >= 2 runs, got shapes {a.shape} and {b.shape}")
+    rng = np.random.default_rng(seed)
+    ra, rb = (x[rng.integers(0, len(x), (n_boot, len(x)))] for x in (a, b))
+    ci = lambda v: [float(q) for q in np.percentile(v, [2.5, 97.5])]  # noqa: E731
+    return {"n": [len(a), len(b)],
+            "p_mann_whitney": float(sps.mannwhitneyu(b, a, alternative="two-sided").pvalue),
+            "p_b_greater": float(sps.mannwhitneyu(b, a, alternative="greater").pvalue),
+            "mean_a_ci95": ci(ra.mean(1)), "mean_b_ci95": ci(rb.mean(1)),
+            "mean_diff": float(b.mean() - a.mean()), "mean_diff_ci95": ci(rb.mean(1) - ra.mean(1)),
+            "std_diff": float(b.std() - a.std()), "std_diff_ci95": ci(rb.std(1) - ra.std(1)),
+            "bootstrap": {"n_boot": n_boot, "seed": seed}}
+
+
 def ga_settings(config, params=None) -> dict:
     """The GA's rates (``params``, default :func:`rfvjax.evolution.default_params`) and the
     selection settings of ``config`` (a :class:`~rfvjax.evolution.GAConfig`), as a summary

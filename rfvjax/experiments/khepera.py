@@ -35,10 +35,11 @@ from pathlib import Path
 import numpy as np
 
 from rfvjax import xla
-from rfvjax.experiments.common import (atomic_write, compile_clock, ga_settings, machine, markdown_table, savefig,
-                                       stats, versions)
+from rfvjax.experiments.common import (atomic_write, compare, compile_clock, ga_settings, machine, markdown_table,
+                                       savefig, stats, versions)
 
-__all__ = ["run", "table2", "PAPER_TABLE2", "CONDITIONS", "ARENAS", "lamp_flag", "semantics", "FULL", "REDUCED"]
+__all__ = ["run", "table2", "comparison_line", "PAPER_TABLE2", "CONDITIONS", "ARENAS", "lamp_flag", "semantics", "FULL",
+           "REDUCED"]
 
 # The paper's Table 2: fitness over 10 runs of 200 generations (1 is best).
 PAPER_TABLE2 = {"RFV": {"mean": 0.7728, "best": 0.8723, "var": 0.0686},
@@ -52,6 +53,7 @@ REDUCED = {"runs": 2, "generations": 25}  # a few minutes on a laptop
 FIGURE_SCENARIO = "LRR"  # held out; left first, so the signal must be forgotten after the first turn
 NAMES = {"input_names": ["L", "C", "R", "B", "G"], "output_names": ["v1", "v2"], "internal_names": ["y1"]}
 LIGHT_SEEN = 0.0  # a lamp counts as seen when the mean light input is above this
+NOISE_STREAM = 1000  # fold_in(key(seed), NOISE_STREAM): the frozen sensor noise's key (conditions use 0, 1)
 
 
 def lamp_flag(light, leaves) -> np.ndarray:
@@ -135,19 +137,28 @@ def table2(summaries, *, benchmark: bool = False) -> str:
         ours, alone = [], []
         for cond, r in s["conditions"].items():
             f, b = r["fitness"], r["best_controller"]
-            name = f"rfvjax {CONDITIONS[cond]}" + (f" ({arena} arena)" if arena else "")
+            where = [f"{arena} arena"] if arena else []
+            if pr.get("sensor_noise"):  # evolved under frozen sensor noise: ours, not the paper's protocol
+                where.append(f"evolved under sensor noise {pr['sensor_noise']:g}")
+            name = f"rfvjax {CONDITIONS[cond]}" + (f" ({', '.join(where)})" if where else "")
             ours.append([name if benchmark else f"**{name}**", rxg, f"{f['mean']:.4f}", f"{f['best']:.4f}",
                          f"{f['var']:.4f}", _std(f), f"{b['held_out_turns_correct']:.0%}",
                          f"{r['held_out_turns_correct_mean']:.0%}", f"{b['semantics']:.2f}"]
                         + [f"{r['wall_time_s'] / 60:.1f}"] * len(wall))
-            a = r.get("fitness_alone")
-            alone.append(None if a is None else
-                         [f"{name}, each run's best re-evaluated alone", rxg, f"{a['mean']:.4f}", f"{a['best']:.4f}",
-                          f"{a['var']:.4f}", _std(a), "", "", ""] + [""] * len(wall))
-        if benchmark:  # each condition's row and its re-evaluation together
-            rows += [row for pair in zip(ours, alone) for row in pair if row is not None]
+            # Each condition's further rows: its bests re-evaluated alone (summaries from before
+            # that have none) and, for runs evolved under sensor noise, without it.
+            more = []
+            for key, label in (("fitness_alone", "each run's best re-evaluated alone"),
+                               ("fitness_noise_free", "each run's best without the noise it evolved under")):
+                a = r.get(key)
+                if a is not None:
+                    more.append([f"{name}, {label}", rxg, f"{a['mean']:.4f}", f"{a['best']:.4f}", f"{a['var']:.4f}",
+                                 _std(a), "", "", ""] + [""] * len(wall))
+            alone.append(more)
+        if benchmark:  # each condition's row and its re-evaluations together
+            rows += [row for mine, more in zip(ours, alone) for row in [mine, *more]]
         else:
-            rows += ours + [row for row in alone if row is not None]
+            rows += ours + [row for more in alone for row in more]
     bound = " / ".join(sorted(bounds))
     where = "this arena" if arenas <= {None} else "the " + " / ".join(sorted(a or "htree" for a in arenas)) + " arena"
     if benchmark:
@@ -159,10 +170,20 @@ def table2(summaries, *, benchmark: bool = False) -> str:
     return markdown_table(header, rows, tight_blanks=not benchmark)
 
 
+def comparison_line(c: dict) -> str:
+    """One sentence for ``table.md``: the rank test and bootstrap intervals of a summary's
+    ``comparison`` (:func:`rfvjax.experiments.common.compare`, a-priori against plain)."""
+    iv = lambda v: f"[{v[0]:+.4f}, {v[1]:+.4f}]"  # noqa: E731
+    return (f"RFV + a-priori against RFV ({c['n'][1]} and {c['n'][0]} runs): mean difference {c['mean_diff']:+.4f} "
+            f"(bootstrap 95% interval {iv(c['mean_diff_ci95'])}), Mann-Whitney U two-sided p = "
+            f"{c['p_mann_whitney']:.3g} (one-sided, a-priori higher: p = {c['p_b_greater']:.3g}); standard deviation "
+            f"difference {c['std_diff']:+.4f} (95% interval {iv(c['std_diff_ci95'])}).")
+
+
 def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int = REDUCED["generations"],
         seed: int = 0, pop_size: int = 50, chunk: int = 5, apriori=None, conditions=("plain", "apriori"),
         steps: int = 500, eval_steps: int = 800, resume: bool = False, progress: bool = True,
-        arena: str = "paper", out_of_hull: str | None = None) -> dict:
+        arena: str = "paper", out_of_hull: str | None = None, sensor_noise: float = 0.0) -> dict:
     """Runs the protocol for each condition and writes the results folder; returns the summary.
 
     The defaults are a reduced protocol (:data:`REDUCED`; :data:`FULL` is the paper's);
@@ -177,6 +198,12 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         (the harder H-tree variant, :mod:`rfvjax.tasks.khepera.maze`).
       out_of_hull: the membership rule outside the sites' hull (default the library's,
         :data:`rfvjax.delaunay.DEFAULT_OUT_OF_HULL`); the a-priori rules (a version 1 file) take it.
+      sensor_noise: std of Gaussian noise on every normalised sensor reading during evolution
+        (0, the default: none, as the paper states none). Frozen: one realisation per training
+        scenario, drawn from ``seed``, the same for every generation
+        (:func:`rfvjax.tasks.khepera.sim.fitness_fn`). With noise, each run's best is also
+        re-evaluated without it (``fitness_noise_free``); the final evaluation on all eight
+        scenarios is noise-free either way.
     """
     if runs < 1 or generations < 1 or pop_size < 2 or chunk < 1 or steps < 1 or eval_steps < 1:
         raise ValueError("runs, generations, chunk, steps and eval_steps must be >= 1 and pop_size >= 2")
@@ -185,6 +212,8 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         raise ValueError(f"conditions must be distinct names among {list(CONDITIONS)}, got {list(conditions)}")
     if arena not in ARENAS:
         raise ValueError(f"arena must be one of {', '.join(ARENAS)}, got {arena!r}")
+    if not (0 <= sensor_noise < 1):
+        raise ValueError(f"sensor_noise must be in [0, 1), got {sensor_noise!r}")
     import jax
     import matplotlib
 
@@ -203,17 +232,24 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     apriori_ctrl = rules.load(apriori_path, spec=spec)[1] if "apriori" in conditions else None
     train, everything = family(TRAIN, arena=arena), family(arena=arena)
     world = sim.make_world(train)
-    fitness = sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps))  # one function object: one compilation
+    # One function object: one compilation. Its own stream of the seed for the frozen noise, so
+    # the GA's keys are those of a noise-free run.
+    noise_key = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM) if sensor_noise else None
+    fitness = sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps, sensor_noise=sensor_noise), key=noise_key)
     bound = sim.fitness_bound(train, steps)
     config = GAConfig(spec, pop_size=pop_size, maximize=True, init_rules=(spec.n_rule_inputs + 1, 16))
     print(f"Khepera light-signal task ({arena} arena): {', '.join(conditions)}; {runs} runs x {generations} "
           f"generations, "
-          f"population {pop_size}, {len(train)} scenarios x {steps} steps, on {len(jax.devices())} "
+          f"population {pop_size}, {len(train)} scenarios x {steps} steps"
+          + (f", sensor noise {sensor_noise} (frozen)" if sensor_noise else "") + f", on {len(jax.devices())} "
           f"{jax.devices()[0].platform} device(s); results go to {out.resolve()}")
     compile_s = compile_clock()
     res, best, curves, walls = _protocol(out, fitness, config, conditions, apriori_ctrl, seed=seed, runs=runs,
-                                         generations=generations, chunk=chunk, resume=resume, progress=progress)
+                                         generations=generations, chunk=chunk, resume=resume, progress=progress,
+                                         task={"sensor_noise": sensor_noise} if sensor_noise else None)
     _reevaluate_alone(fitness, best, res, conditions, runs)
+    if sensor_noise:
+        _reevaluate_noise_free(sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps)), best, res, conditions, runs)
     ev, tr = _evaluate_all(spec, everything, best, conditions, eval_steps)
     compile_s = compile_s()
     _analyse_conditions(res, ev, tr, everything, HELD_OUT, conditions, runs)
@@ -227,12 +263,19 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     protocol = {"arena": arena, "runs": runs, "generations": generations, "pop_size": pop_size, "seed": seed,
                 **ga_settings(config),
                 "capacity": spec.capacity, "init_rules": list(config.init_rules), "train": list(TRAIN),
-                "held_out": list(HELD_OUT), "steps": steps, "eval_steps": eval_steps,
+                "held_out": list(HELD_OUT), "steps": steps, "eval_steps": eval_steps, "sensor_noise": sensor_noise,
                 "apriori_rules": str(apriori_path) if "apriori" in conditions else None,
                 "full_protocol": runs == FULL["runs"] and generations == FULL["generations"] and pop_size == 50}
     summary = _summary(protocol, res, bound, walls, compile_s)
+    if set(conditions) == set(CONDITIONS) and runs >= 2:
+        # The paper's claim, tested: the a-priori condition scores higher and varies less.
+        summary["comparison"] = {"what": "RFV + a-priori (b) against RFV (a): each run's best fitness, re-evaluated "
+                                         "alone", **compare(res["plain"]["fitness_alone_per_run"],
+                                                            res["apriori"]["fitness_alone_per_run"])}
     atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     table = table2([summary]) + "\n"
+    if "comparison" in summary:
+        table += "\n" + comparison_line(summary["comparison"]) + "\n"
     atomic_write(out / "table.md", table)
     print(table)
     print(f"wall time {summary['wall_time_s']:.0f} s (compiling {compile_s:.0f} s); wrote {out / 'summary.json'}, "
@@ -254,7 +297,8 @@ def _summary(protocol, res, bound, walls, compile_s) -> dict:
     }
 
 
-def _protocol(out, fitness, config, conditions, apriori, *, seed, runs, generations, chunk, resume, progress):
+def _protocol(out, fitness, config, conditions, apriori, *, seed, runs, generations, chunk, resume, progress,
+              task=None):
     """The GA runs of each condition, checkpointed in ``out``: per condition its results so far,
     its runs' best controllers, best-so-far curves (runs, generations) and wall seconds."""
     import jax
@@ -270,7 +314,8 @@ def _protocol(out, fitness, config, conditions, apriori, *, seed, runs, generati
         ckey = jax.random.fold_in(jax.random.key(seed), list(CONDITIONS).index(cond))
         state, hist = evolve(ckey, fitness, config, generations=generations,
                              runs=runs, chunk=chunk, apriori=apriori if cond == "apriori" else None,
-                             checkpoint=out / f"checkpoint_{cond}.npz", resume=resume, progress=progress)
+                             checkpoint=out / f"checkpoint_{cond}.npz", resume=resume, progress=progress,
+                             task=task)
         walls[cond] = time.perf_counter() - t0
         fit = np.asarray(state.best_fitness, np.float64)
         res[cond] = {"fitness": stats(fit, maximize=True), "fitness_per_run": fit.tolist(),
@@ -301,6 +346,17 @@ def _reevaluate_alone(fitness, best, res, conditions, runs) -> None:
         if not same:
             print(f"warning: {CONDITIONS[cond]}: a best re-evaluated alone scores differently from the GA's record "
                   f"(is XLA_FLAGS missing {' '.join(xla.DETERMINISTIC_FLAGS)}?)")
+
+
+def _reevaluate_noise_free(fitness, best, res, conditions, runs) -> None:
+    """Adds to ``res`` each run's best evaluated alone without the frozen noise it evolved
+    under (``fitness_noise_free``): how much of its fitness it owes to that one realisation."""
+    import jax
+
+    free = jax.jit(fitness)
+    for cond in conditions:
+        f = np.array([float(free(jax.tree.map(lambda a: a[k:k + 1], best[cond]))[0]) for k in range(runs)])
+        res[cond].update({"fitness_noise_free": stats(f, maximize=True), "fitness_noise_free_per_run": f.tolist()})
 
 
 def _evaluate_all(spec, everything, best, conditions, eval_steps):

@@ -330,13 +330,23 @@ def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskCo
     return Evaluation(fmean(per, 1), per, ~envT.alive.reshape(P, E), traj)
 
 
-def fitness_fn(world: World, spec: ControllerSpec, config: TaskConfig = TaskConfig()):
-    """A fitness function for :func:`rfvjax.evolution.evolve`: population -> (P,) fitness (maximise)."""
-    if config.noisy:
-        raise ValueError("fitness_fn runs noise-free; use evaluate() with a key for noisy evaluations")
+def fitness_fn(world: World, spec: ControllerSpec, config: TaskConfig = TaskConfig(), key: jax.Array | None = None):
+    """A fitness function for :func:`rfvjax.evolution.evolve`: population -> (P,) fitness (maximise).
+
+    With noise in ``config``, ``key`` is required and fixes one noise realisation per scenario
+    for every call ("frozen" noise, common random numbers): every individual of every
+    generation meets the same noisy readings, so fitness stays a deterministic function of the
+    controller, selection compares like with like, and checkpoints resume bit-identically. Why
+    noise at all: in the paper arena a centred robot's side and back sensors read exactly 0, so
+    noise-free inputs lie on the face L = R = B = 0 of the input cube, where only sites on that
+    face (the a-priori rules) carry membership (docs/khepera.md).
+    """
+    if config.noisy and key is None:
+        raise ValueError("a noisy fitness_fn needs key= (one frozen noise realisation per scenario); "
+                         "or use evaluate() with a key of its own per call")
 
     def fitness(pop):
-        return evaluate(world, spec, pop, config).fitness
+        return evaluate(world, spec, pop, config, key if config.noisy else None).fitness
 
     return fitness
 
