@@ -172,9 +172,12 @@ def test_khepera_run_under_frozen_sensor_noise(tmp_path):
     for r in s["conditions"].values():
         assert r["alone_equals_ga"] and len(r["fitness_noise_free_per_run"]) == 2
         assert set(r["fitness_noise_free"]) >= {"mean", "best", "std"}
+        assert r["fitness_fresh_noise"]["draws"] == khepera.FRESH_DRAWS and len(r["fitness_fresh_noise_per_run"]) == 2
+    assert s["protocol"]["light_seen_threshold"] == pytest.approx(0.15)
     assert s["comparison"]["n"] == [2, 2] and 0 <= s["comparison"]["p_mann_whitney"] <= 1
     table = (tmp_path / "table.md").read_text()
     assert "evolved under sensor noise 0.05" in table and "without the noise it evolved under" in table
+    assert f"under fresh noise (mean of {khepera.FRESH_DRAWS} draws)" in table
     assert "Mann-Whitney U two-sided p =" in table
     assert json.loads((tmp_path / "summary.json").read_text())["comparison"] == s["comparison"]
     # The noise is part of the task the checkpoints belong to: resuming with another is refused.

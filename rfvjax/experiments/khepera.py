@@ -53,11 +53,14 @@ REDUCED = {"runs": 2, "generations": 25}  # a few minutes on a laptop
 FIGURE_SCENARIO = "LRR"  # held out; left first, so the signal must be forgotten after the first turn
 NAMES = {"input_names": ["L", "C", "R", "B", "G"], "output_names": ["v1", "v2"], "internal_names": ["y1"]}
 LIGHT_SEEN = 0.0  # a lamp counts as seen when the mean light input is above this
-NOISE_STREAM = 1000  # fold_in(key(seed), NOISE_STREAM): the frozen sensor noise's key (conditions use 0, 1)
+# fold_in(key(seed), NOISE_STREAM): the frozen sensor noise's key (conditions use 0, 1); + 1 the
+# fresh draws the bests are re-evaluated under, + 2 the final evaluation's noise.
+NOISE_STREAM = 1000
+FRESH_DRAWS = 8  # fresh noise realisations per best
 
 
-def lamp_flag(light, leaves) -> np.ndarray:
-    """1 from a step where a lamp is seen (``light > LIGHT_SEEN``) until the robot leaves the
+def lamp_flag(light, leaves, threshold: float = LIGHT_SEEN) -> np.ndarray:
+    """1 from a step where a lamp is seen (``light > threshold``) until the robot leaves the
     next intersection, else 0: the meaning the paper gives its internal unit.
 
     Args:
@@ -69,7 +72,7 @@ def lamp_flag(light, leaves) -> np.ndarray:
         if ends and t >= ends[0]:
             on = False
             ends.pop(0)
-        on = on or g > LIGHT_SEEN
+        on = on or g > threshold
         flag[t] = on
     return flag
 
@@ -82,7 +85,7 @@ def semantics(h, flag) -> float:
     return float(np.corrcoef(h, flag)[0, 1])
 
 
-def _analyse(scs, tr, held_out) -> dict:
+def _analyse(scs, tr, held_out, light_seen: float = LIGHT_SEEN) -> dict:
     """Turns and semantics of one controller from its recorded trajectories on ``scs``."""
     from rfvjax.tasks.khepera.turns import passages, turns_taken
 
@@ -91,7 +94,7 @@ def _analyse(scs, tr, held_out) -> dict:
         xy = tr["pose"][e, :, :2]
         turns = turns_taken(sc, xy)
         leaves = [p[1] for p in passages(sc, xy) if p is not None]
-        flag = lamp_flag(tr["inputs"][e, :, 4], leaves)
+        flag = lamp_flag(tr["inputs"][e, :, 4], leaves, light_seen)
         per[sc.name] = {"turns": turns, "correct": [t == w for t, w in zip(turns, sc.turns)], "leaves": leaves}
         if sc.name in held_out:
             hs.append(tr["h"][e, :, 0])
@@ -149,7 +152,9 @@ def table2(summaries, *, benchmark: bool = False) -> str:
             # that have none) and, for runs evolved under sensor noise, without it.
             more = []
             for key, label in (("fitness_alone", "each run's best re-evaluated alone"),
-                               ("fitness_noise_free", "each run's best without the noise it evolved under")):
+                               ("fitness_noise_free", "each run's best without the noise it evolved under"),
+                               ("fitness_fresh_noise", "each run's best under fresh noise (mean of "
+                                f"{r.get('fitness_fresh_noise', {}).get('draws')} draws)")):
                 a = r.get(key)
                 if a is not None:
                     more.append([f"{name}, {label}", rxg, f"{a['mean']:.4f}", f"{a['best']:.4f}", f"{a['var']:.4f}",
@@ -248,22 +253,34 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
                                          generations=generations, chunk=chunk, resume=resume, progress=progress,
                                          task={"sensor_noise": sensor_noise} if sensor_noise else None)
     _reevaluate_alone(fitness, best, res, conditions, runs)
+    eval_config, eval_key = sim.TaskConfig(steps=eval_steps, sensor_noise=sensor_noise), None
     if sensor_noise:
         _reevaluate_noise_free(sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps)), best, res, conditions, runs)
-    ev, tr = _evaluate_all(spec, everything, best, conditions, eval_steps)
+        # Noise the GA never saw: is the best owed to its one frozen realisation? The final
+        # evaluation takes fresh noise too, since these controllers are made for noisy readings.
+        fresh = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM + 1)
+        _reevaluate_fresh_noise(world, spec, sim.TaskConfig(steps=steps, sensor_noise=sensor_noise), fresh, best, res,
+                                conditions, runs)
+        eval_key = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM + 2)
+    # Under noise the light input is never exactly 0 (the mean of 8 clipped readings sits near
+    # 0.4 std with a spread near 0.2 std): "a lamp was seen" needs a reading above that floor.
+    light_seen = LIGHT_SEEN + 3 * sensor_noise
+    ev, tr = _evaluate_all(spec, everything, best, conditions, eval_config, eval_key)
     compile_s = compile_s()
-    _analyse_conditions(res, ev, tr, everything, HELD_OUT, conditions, runs)
+    _analyse_conditions(res, ev, tr, everything, HELD_OUT, conditions, runs, light_seen)
     for cond in conditions:
         i = res[cond]["best_run"]
         rules.save(out / f"best_{cond}.json", spec, jax.tree.map(lambda a: a[i], best[cond]), names=NAMES,
                    description=f"best of {runs} runs x {generations} generations ({CONDITIONS[cond]}), run {i}; "
                                f"training fitness {res[cond]['fitness_alone_per_run'][i]:.4f} alone, "
                                f"{res[cond]['fitness_per_run'][i]:.4f} in the GA")
-    _figures(out, res, curves, tr, everything, conditions, runs=runs, generations=generations, eval_steps=eval_steps)
+    _figures(out, res, curves, tr, everything, conditions, runs=runs, generations=generations, eval_steps=eval_steps,
+             light_seen=light_seen)
     protocol = {"arena": arena, "runs": runs, "generations": generations, "pop_size": pop_size, "seed": seed,
                 **ga_settings(config),
                 "capacity": spec.capacity, "init_rules": list(config.init_rules), "train": list(TRAIN),
                 "held_out": list(HELD_OUT), "steps": steps, "eval_steps": eval_steps, "sensor_noise": sensor_noise,
+                "light_seen_threshold": light_seen,
                 "apriori_rules": str(apriori_path) if "apriori" in conditions else None,
                 "full_protocol": runs == FULL["runs"] and generations == FULL["generations"] and pop_size == 50}
     summary = _summary(protocol, res, bound, walls, compile_s)
@@ -359,26 +376,50 @@ def _reevaluate_noise_free(fitness, best, res, conditions, runs) -> None:
         res[cond].update({"fitness_noise_free": stats(f, maximize=True), "fitness_noise_free_per_run": f.tolist()})
 
 
-def _evaluate_all(spec, everything, best, conditions, eval_steps):
-    """Every run's best controller on all scenarios for ``eval_steps`` steps, in one batch
-    (condition by condition, run by run): the evaluation and its trajectories as numpy arrays."""
+def _stacked(best, conditions):
+    """Every run's best controller of each condition in one batch, condition by condition."""
     import jax
 
     from rfvjax.controller import Controller
-    from rfvjax.tasks.khepera import sim
 
     pop = jax.tree.map(lambda *a: np.concatenate(a), *[best[c] for c in conditions])
-    pop = Controller(*(jax.numpy.asarray(a) for a in pop))
-    ev = sim.evaluate_jit(sim.make_world(everything), spec, pop, sim.TaskConfig(steps=eval_steps), record=True)
+    return Controller(*(jax.numpy.asarray(a) for a in pop))
+
+
+def _reevaluate_fresh_noise(world, spec, config, key, best, res, conditions, runs, draws: int = FRESH_DRAWS) -> None:
+    """Adds to ``res`` each run's best on the training scenarios under ``draws`` noise
+    realisations it never met (``fitness_fresh_noise``: the mean over draws, per run)."""
+    import jax
+
+    from rfvjax.tasks.khepera import sim
+
+    pop = _stacked(best, conditions)
+    ev = jax.jit(lambda k: sim.evaluate(world, spec, pop, config, k).fitness)
+    f = np.mean([np.asarray(ev(jax.random.fold_in(key, i)), np.float64) for i in range(draws)], axis=0)
+    for k, cond in enumerate(conditions):
+        per = f[k * runs:(k + 1) * runs]
+        res[cond].update({"fitness_fresh_noise": {**stats(per, maximize=True), "draws": draws},
+                          "fitness_fresh_noise_per_run": per.tolist()})
+
+
+def _evaluate_all(spec, everything, best, conditions, config, key=None):
+    """Every run's best controller on all scenarios under ``config`` (a TaskConfig; ``key``
+    when it has noise), in one batch (condition by condition, run by run): the evaluation and
+    its trajectories as numpy arrays."""
+    import jax
+
+    from rfvjax.tasks.khepera import sim
+
+    ev = sim.evaluate_jit(sim.make_world(everything), spec, _stacked(best, conditions), config, key, record=True)
     return ev, jax.tree.map(np.asarray, ev.trajectory)
 
 
-def _analyse_conditions(res, ev, tr, everything, held_out, conditions, runs) -> None:
+def _analyse_conditions(res, ev, tr, everything, held_out, conditions, runs, light_seen=LIGHT_SEEN) -> None:
     """Adds to ``res`` the turns and semantics of every run's best, and picks each condition's
     best controller: the one that is best when run alone, not the luckiest in a batch."""
     for k, cond in enumerate(conditions):
         rows = range(k * runs, (k + 1) * runs)
-        analyses = [_analyse(everything, {n: tr[n][i] for n in tr}, held_out) for i in rows]
+        analyses = [_analyse(everything, {n: tr[n][i] for n in tr}, held_out, light_seen) for i in rows]
         i = int(np.argmax(res[cond]["fitness_alone_per_run"]))
         res[cond].update({
             "best_run": i, "best_controller": analyses[i],
@@ -388,7 +429,8 @@ def _analyse_conditions(res, ev, tr, everything, held_out, conditions, runs) -> 
         })
 
 
-def _figures(out, res, curves, tr, everything, conditions, *, runs, generations, eval_steps) -> None:
+def _figures(out, res, curves, tr, everything, conditions, *, runs, generations, eval_steps,
+             light_seen=LIGHT_SEEN) -> None:
     """``fitness_curves.png``, and the best controllers' ``trajectory.png`` and ``internal_unit.png``
     on :data:`FIGURE_SCENARIO`."""
     import matplotlib.pyplot as plt
@@ -417,7 +459,7 @@ def _figures(out, res, curves, tr, everything, conditions, *, runs, generations,
     fig, axes = plt.subplots(len(conditions), 1, figsize=(8, 2.6 * len(conditions)), squeeze=False)
     for ax, c, r in zip(axes[:, 0], conditions, rows):
         leaves = res[c]["best_controller"]["scenarios"][sc.name]["leaves"]
-        plot.plot_internal(tr["h"][r, e, :, 0], lamp_seen=tr["inputs"][r, e, :, 4] > LIGHT_SEEN, intersections=leaves,
+        plot.plot_internal(tr["h"][r, e, :, 0], lamp_seen=tr["inputs"][r, e, :, 4] > light_seen, intersections=leaves,
                            ax=ax, title=f"{CONDITIONS[c]}: internal unit on {sc.name} (corr. with 'lamp seen' "
                                         f"{res[c]['best_controller']['semantics']:.2f} over held-out scenarios)")
     fig.tight_layout()
