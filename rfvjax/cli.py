@@ -457,7 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
                     metavar="STD",
                     help="evolve under Gaussian noise of this std on every normalised sensor reading, one frozen "
                          "realisation per training scenario (default 0: none, the paper states none); the bests "
-                         "are also re-evaluated without it")
+                         "are also re-evaluated without it and under fresh noise")
     ru = sub.add_parser("rules", help="print a rule base as if-then text; with --trajectory, how much each rule fires",
                         description="Prints the rules of a rule file (or of the best controllers of an `rfvjax "
                                     "khepera` results folder) as if-then text with the input and output names. "

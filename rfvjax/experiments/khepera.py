@@ -207,8 +207,9 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         (0, the default: none, as the paper states none). Frozen: one realisation per training
         scenario, drawn from ``seed``, the same for every generation
         (:func:`rfvjax.tasks.khepera.sim.fitness_fn`). With noise, each run's best is also
-        re-evaluated without it (``fitness_noise_free``); the final evaluation on all eight
-        scenarios is noise-free either way.
+        re-evaluated without it (``fitness_noise_free``) and under fresh noise
+        (``fitness_fresh_noise``), and the final evaluation on all eight scenarios takes fresh
+        noise too.
     """
     if runs < 1 or generations < 1 or pop_size < 2 or chunk < 1 or steps < 1 or eval_steps < 1:
         raise ValueError("runs, generations, chunk, steps and eval_steps must be >= 1 and pop_size >= 2")
@@ -240,7 +241,8 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     # One function object: one compilation. Its own stream of the seed for the frozen noise, so
     # the GA's keys are those of a noise-free run.
     noise_key = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM) if sensor_noise else None
-    fitness = sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps, sensor_noise=sensor_noise), key=noise_key)
+    train_config = sim.TaskConfig(steps=steps, sensor_noise=sensor_noise)
+    fitness = sim.fitness_fn(world, spec, train_config, key=noise_key)
     bound = sim.fitness_bound(train, steps)
     config = GAConfig(spec, pop_size=pop_size, maximize=True, init_rules=(spec.n_rule_inputs + 1, 16))
     print(f"Khepera light-signal task ({arena} arena): {', '.join(conditions)}; {runs} runs x {generations} "
@@ -259,8 +261,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         # Noise the GA never saw: is the best owed to its one frozen realisation? The final
         # evaluation takes fresh noise too, since these controllers are made for noisy readings.
         fresh = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM + 1)
-        _reevaluate_fresh_noise(world, spec, sim.TaskConfig(steps=steps, sensor_noise=sensor_noise), fresh, best, res,
-                                conditions, runs)
+        _reevaluate_fresh_noise(world, spec, train_config, fresh, best, res, conditions, runs)
         eval_key = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM + 2)
     # Under noise the light input is never exactly 0 (the mean of 8 clipped readings sits near
     # 0.4 std with a spread near 0.2 std): "a lamp was seen" needs a reading above that floor.
@@ -352,11 +353,7 @@ def _reevaluate_alone(fitness, best, res, conditions, runs) -> None:
     (rfvjax.ordered, rfvjax.xla), so each best re-evaluated alone (P = 1) must score exactly
     what the GA recorded: checked here, on every run, and reported.
     """
-    import jax
-
-    alone = jax.jit(fitness)
-    for cond in conditions:
-        fa = np.array([float(alone(jax.tree.map(lambda a: a[k:k + 1], best[cond]))[0]) for k in range(runs)])
+    for cond, fa in _each_alone(fitness, best, conditions, runs):
         same = bool(np.array_equal(fa, np.asarray(res[cond]["fitness_per_run"], fa.dtype)))
         res[cond].update({"fitness_alone": stats(fa, maximize=True), "fitness_alone_per_run": fa.tolist(),
                           "alone_equals_ga": same})
@@ -365,14 +362,19 @@ def _reevaluate_alone(fitness, best, res, conditions, runs) -> None:
                   f"(is XLA_FLAGS missing {' '.join(xla.DETERMINISTIC_FLAGS)}?)")
 
 
+def _each_alone(fitness, best, conditions, runs):
+    """(condition, (runs,) float array): each run's best scored by ``fitness`` alone (P = 1)."""
+    import jax
+
+    alone = jax.jit(fitness)
+    for cond in conditions:
+        yield cond, np.array([float(alone(jax.tree.map(lambda a: a[k:k + 1], best[cond]))[0]) for k in range(runs)])
+
+
 def _reevaluate_noise_free(fitness, best, res, conditions, runs) -> None:
     """Adds to ``res`` each run's best evaluated alone without the frozen noise it evolved
     under (``fitness_noise_free``): how much of its fitness it owes to that one realisation."""
-    import jax
-
-    free = jax.jit(fitness)
-    for cond in conditions:
-        f = np.array([float(free(jax.tree.map(lambda a: a[k:k + 1], best[cond]))[0]) for k in range(runs)])
+    for cond, f in _each_alone(fitness, best, conditions, runs):
         res[cond].update({"fitness_noise_free": stats(f, maximize=True), "fitness_noise_free_per_run": f.tolist()})
 
 
