@@ -160,7 +160,8 @@ def step(spec: ControllerSpec, ctrl: Controller, ss: delaunay.SiteSet, state: In
     """
     I = normalize_inputs(spec, x, state.h)
     # The basis search is discrete: gradients flow through the weights alone (see delaunay.weights).
-    lp = delaunay.solve_dual(ss, state.lp, jax.lax.stop_gradient(I))
+    J = jax.lax.stop_gradient(I)
+    lp = delaunay.recover(ss, delaunay.solve_dual(ss, state.lp, J), J)  # cold where the warm solve failed
     y, h_next = _outputs(spec, delaunay.grouped(ss, ctrl.coeffs), ss, lp, I)
     return y, InferenceState(h=h_next, lp=lp)
 
@@ -211,7 +212,8 @@ def population_closed_loop(spec: ControllerSpec, pop: Controller, observe, advan
         env, state = carry
         I = norm(obs(env), state.h)
         # The basis search is discrete: gradients flow through the weights alone.
-        lp = solve(ss, state.lp, jax.lax.stop_gradient(I))
+        J = jax.lax.stop_gradient(I)
+        lp = delaunay.recover_batch(ss, solve(ss, state.lp, J), J)  # cold where a warm solve failed
         y, h = jax.vmap(lambda g, s, l, i: _outputs(spec, g, s, l, i))(G, ss, lp, I)
         env, rec = jax.vmap(advance)(env, y)
         return (env, InferenceState(h, lp)), (rec, h, lp.converged)

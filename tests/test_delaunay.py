@@ -3,6 +3,7 @@
 import functools
 import itertools
 import logging
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -465,3 +466,49 @@ def test_prepared_queries_equal_membership_bit_for_bit():
     for p in range(3):
         np.testing.assert_array_equal(np.asarray(mus[p]), np.asarray(membership(pop[p], act[p], x, chunk=16)))
     assert np.all(np.asarray(mus)[~np.broadcast_to(np.asarray(act)[:, None], mus.shape)] == 0)
+
+
+WARM_NAN_CASE = Path(__file__).parent / "data" / "warm_nan_case.npz"
+_WARM_NAN_SCRIPT = """
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+from rfvjax import delaunay
+from rfvjax.delaunay import membership, membership_trajectory, tracking
+d = np.load(sys.argv[1])
+sites, active, xs = (jnp.asarray(d[k]) for k in ("sites", "active", "xs"))
+cold = np.asarray(membership(sites, active, xs))
+warm, info = membership_trajectory(sites, active, xs)
+tracking.recover = lambda ss, st, x: st  # the solver as it was: no second chance
+
+
+@jax.jit
+def raw(sites, active, xs):
+    ss = delaunay.build(sites, active, delaunay.DEFAULT_OUT_OF_HULL)
+    mu, _, info = tracking.track(ss, delaunay.solve_primal(ss, xs[0]), xs)
+    return mu, info.converged
+
+
+mu, conv = raw(sites, active, xs)
+print(json.dumps({"diff": float(np.abs(np.asarray(warm) - cold).max()), "converged": bool(np.all(info.converged)),
+                  "raw_finite": bool(np.isfinite(np.asarray(mu[-1])).all()), "raw_converged": bool(conv[-1])}))
+"""
+
+
+@pytest.mark.slow
+def test_a_warm_solve_that_fails_is_redone_cold():
+    """An evolved Khepera controller (19 sites in 6-D) and 7 noisy closed-loop inputs on which,
+    without rfvjax's XLA flags, a float32 dual pivot passes through a nearly singular basis: the
+    warm solve ends unconverged with NaN weights. recover() redoes it cold, so warm == cold.
+    (It runs in a process of its own: this suite's XLA flags round the case differently.)"""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    r = subprocess.run([sys.executable, "-c", _WARM_NAN_SCRIPT, str(WARM_NAN_CASE)], capture_output=True, text=True,
+                       env=env, timeout=600)
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert not got["raw_finite"] and not got["raw_converged"]  # the case really needs the fallback
+    assert got["converged"] and got["diff"] < 2e-5

@@ -78,7 +78,7 @@ from rfvjax.delaunay.basis import refactor
 from rfvjax.delaunay.lp import (DEFAULT_OUT_OF_HULL, LEGACY_OUT_OF_HULL, OUT_OF_HULL, Info, LPState, SiteSet, build,
                                check_out_of_hull)
 from rfvjax.delaunay.readout import basic_weights, grouped, weights
-from rfvjax.delaunay.simplex import solve_dual, solve_dual_batch, solve_primal
+from rfvjax.delaunay.simplex import recover, recover_batch, solve_dual, solve_dual_batch, solve_primal
 from rfvjax.delaunay.tracking import track
 
 __all__ = [
@@ -100,6 +100,8 @@ __all__ = [
     "basic_weights",
     "grouped",
     "solve_dual_batch",
+    "recover",
+    "recover_batch",
     "membership",
     "membership_info",
     "Prepared",

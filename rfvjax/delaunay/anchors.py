@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from rfvjax.delaunay.basis import clean_prices, inverse, is_basic, lex_argmin, lex_clamp, lex_negative, refactor
 from rfvjax.delaunay.compaction import finish_lanes
 from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances
-from rfvjax.delaunay.simplex import solve_dual, solve_primal
+from rfvjax.delaunay.simplex import primal_fallback, recover, solve_dual, solve_primal
 from rfvjax.ordered import fsum, matmul, matvec, vecmat
 
 __all__ = ["Anchors", "build_anchors", "solve_from_anchors", "solve_chunk"]
@@ -129,13 +129,6 @@ def _tableau_finish(ss: SiteSet, tab: _Tableau, start: LPState, x) -> LPState:
     return st._replace(pivots=jnp.where(optimal, tab.pivots, tab.pivots + st.pivots))
 
 
-def _primal_fallback(ss: SiteSet, st: LPState, x) -> LPState:
-    """Last resort for a lane the dual method could not finish: the primal method from scratch."""
-    cold = solve_primal(ss, x, enabled=~st.converged)
-    out = jax.tree.map(lambda c, d: jnp.where(st.converged, d, c), cold, st)
-    return out._replace(pivots=jnp.where(st.converged, st.pivots, st.pivots + cold.pivots))
-
-
 def solve_from_anchors(ss: SiteSet, anchors: Anchors, x: jax.Array) -> LPState:
     """Cold solve of one query: dual simplex from the nearest anchor's basis.
 
@@ -146,7 +139,7 @@ def solve_from_anchors(ss: SiteSet, anchors: Anchors, x: jax.Array) -> LPState:
     """
     tab, start = _tableau_start(ss, anchors, x)
     st = _tableau_finish(ss, _tableau_run(ss, tab, MAX_DUAL_PIVOTS), start, x)
-    st = jax.lax.cond(st.converged, lambda: st, lambda: _primal_fallback(ss, st, x))
+    st = recover(ss, st, x)
     # Without a valid anchor (fewer than n + 1 sites, say) fall back to the primal method.
     return jax.lax.cond(jnp.any(anchors.valid), lambda: st, lambda: solve_primal(ss, x))
 
@@ -172,7 +165,7 @@ def solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 5
     tab = finish_lanes(tab, todo, max(1, Q // 4), 2, run)
     st = jax.vmap(lambda t, s0, q: _tableau_finish(ss, t, s0, q))(tab, start, qs)
     # Chunk-level branch: the fallback's set-up is only paid by chunks that need it.
-    fallback = jax.vmap(lambda s, q: _primal_fallback(ss, s, q))
+    fallback = jax.vmap(lambda s, q: primal_fallback(ss, s, q))
     st = jax.lax.cond(jnp.all(st.converged), lambda: st, lambda: fallback(st, qs))
     primal = lambda: jax.vmap(lambda q: solve_primal(ss, q))(qs)  # noqa: E731
     return jax.lax.cond(jnp.any(anchors.valid), lambda: st, primal)

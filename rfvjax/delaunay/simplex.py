@@ -13,7 +13,7 @@ from rfvjax.delaunay.compaction import compact_round, finish_lanes, take
 from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances
 from rfvjax.ordered import matvec, vecmat
 
-__all__ = ["solve_primal", "solve_dual", "solve_dual_batch"]
+__all__ = ["solve_primal", "solve_dual", "solve_dual_batch", "primal_fallback", "recover", "recover_batch"]
 
 def _basic_mask(st: LPState, N: int):
     return is_basic(st.basis, N)
@@ -176,3 +176,30 @@ def solve_dual_batch(ss: SiteSet, st: LPState, x: jax.Array, first_cap: int = 0,
     # B // last lanes: beyond four rounds' worth, all go at once.
     c = finish_lanes(c, todo, max(1, B // last), 4, run_for(MAX_DUAL_PIVOTS))
     return jax.vmap(_dual_result)(ss, c)
+
+
+def primal_fallback(ss: SiteSet, st: LPState, x) -> LPState:
+    """Last resort for a lane the dual method could not finish: the primal method from scratch
+    where ``st`` did not converge (``st`` itself where it did)."""
+    cold = solve_primal(ss, x, enabled=~st.converged)
+    out = jax.tree.map(lambda c, d: jnp.where(st.converged, d, c), cold, st)
+    return out._replace(pivots=jnp.where(st.converged, st.pivots, st.pivots + cold.pivots))
+
+
+def recover(ss: SiteSet, st: LPState, x) -> LPState:
+    """A warm solve's result, redone cold (:func:`primal_fallback`) if it did not converge.
+
+    In float32 a dual pivot can pass through a nearly singular basis (|pivot| near the pivot
+    tolerance) and, rarely, leave the inverse non-finite: the solve then stops unconverged with
+    NaN weights, and a closed loop would carry that basis on (NaN fitness). Found on an evolved
+    Khepera controller under sensor noise without rfvjax's XLA flags
+    (tests/data/warm_nan_case.npz); a cold solve of the same query is fine. Converged lanes are
+    returned unchanged, bit for bit.
+    """
+    return jax.lax.cond(st.converged, lambda: st, lambda: primal_fallback(ss, st, x))
+
+
+def recover_batch(ss: SiteSet, st: LPState, x) -> LPState:
+    """:func:`recover` for a batch (leading axis of ss, st, x) behind one batch-level branch, so
+    the common case (every lane converged) costs a reduction, not a primal set-up per lane."""
+    return jax.lax.cond(jnp.all(st.converged), lambda: st, lambda: jax.vmap(primal_fallback)(ss, st, x))

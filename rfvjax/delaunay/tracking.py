@@ -8,7 +8,7 @@ import jax.numpy as jnp
 from rfvjax.delaunay.basis import refactor
 from rfvjax.delaunay.lp import Info, LPState, SiteSet, rhs, tolerances
 from rfvjax.delaunay.readout import basis_memberships
-from rfvjax.delaunay.simplex import solve_dual
+from rfvjax.delaunay.simplex import recover, solve_dual
 from rfvjax.ordered import matvec
 
 __all__ = ["track"]
@@ -55,7 +55,7 @@ def track(ss: SiteSet, st: LPState, xs: jax.Array, block: int = 32):
             bases = jnp.where(keep[:, None], st.basis, bases)
             Binvs = jnp.where(keep[:, None, None], st.Binv, Binvs)
             tb = jnp.minimum(t_bad, R - 1)
-            new = solve_dual(ss, st, xb[tb])
+            new = recover(ss, solve_dual(ss, st, xb[tb]), xb[tb])  # cold where the warm solve failed
             hit = (steps == tb) & (t_bad < R)
             bases = jnp.where(hit[:, None], new.basis, bases)
             Binvs = jnp.where(hit[:, None, None], new.Binv, Binvs)
