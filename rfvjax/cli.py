@@ -129,7 +129,7 @@ def _khepera(args) -> int:
                     generations=args.generations or protocol["generations"], seed=args.seed, pop_size=args.pop_size,
                     chunk=args.chunk, apriori=args.apriori, conditions=args.conditions, steps=args.steps,
                     eval_steps=args.eval_steps, resume=args.resume, progress=not args.no_progress, arena=args.arena,
-                    out_of_hull=args.out_of_hull, sensor_noise=args.sensor_noise)
+                    out_of_hull=args.out_of_hull, sensor_noise=args.sensor_noise, noise=args.noise)
     except BAD_FILE_ERRORS as e:
         return _fail("khepera", e)
     return 0
@@ -458,6 +458,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="evolve under Gaussian noise of this std on every normalised sensor reading, one frozen "
                          "realisation per training scenario (default 0: none, the paper states none); the bests "
                          "are also re-evaluated without it and under fresh noise")
+    kh.add_argument("--noise", choices=list(khepera.NOISE_MODES), default=kh_run["noise"],
+                    help="with --sensor-noise: 'frozen', one realisation for the whole run, or 'redrawn', new "
+                         "noise every generation (each run's best then picked again under fresh draws) "
+                         f"(default: {kh_run['noise']})")
     ru = sub.add_parser("rules", help="print a rule base as if-then text; with --trajectory, how much each rule fires",
                         description="Prints the rules of a rule file (or of the best controllers of an `rfvjax "
                                     "khepera` results folder) as if-then text with the input and output names. "
@@ -484,6 +488,8 @@ def main(argv=None) -> int:
             ap.error("--pop-size must be >= 2")
         if len(set(args.conditions)) != len(args.conditions):
             ap.error("--conditions must not repeat a condition")
+        if args.noise == "redrawn" and not args.sensor_noise:
+            ap.error("--noise redrawn needs --sensor-noise > 0")
         _use_all_cores()
         _import_mjx_quietly()
         return _khepera(args)

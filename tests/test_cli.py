@@ -32,7 +32,7 @@ def test_defaults_come_from_the_experiments():
     ft = FinetuneConfig()
     assert (pl.ft_every, pl.ft_steps, pl.ft_top, pl.ft_lr) == (ft.every, ft.steps, ft.top, ft.learning_rate)
     kh, want = ap.parse_args(["khepera"]), _defaults(khepera.run)
-    for k in ("pop_size", "seed", "chunk", "steps", "eval_steps", "out", "sensor_noise"):
+    for k in ("pop_size", "seed", "chunk", "steps", "eval_steps", "out", "sensor_noise", "noise"):
         assert getattr(kh, k) == want[k], k
     assert kh.conditions == list(want["conditions"])
     assert want["runs"] == khepera.REDUCED["runs"] and want["generations"] == khepera.REDUCED["generations"]
@@ -140,6 +140,8 @@ def test_commands_print_no_warp_notice(tmp_path):
     (["khepera", "--sensor-noise", "-0.1"], "--sensor-noise must be in [0, 1)"),
     (["khepera", "--sensor-noise", "nan"], "--sensor-noise must be in [0, 1)"),
     (["khepera", "--sensor-noise", "lots"], "--sensor-noise must be a number"),
+    (["khepera", "--noise", "redrawn"], "--noise redrawn needs --sensor-noise > 0"),
+    (["khepera", "--noise", "fresh"], "invalid choice"),
 ])
 def test_commands_refuse_bad_arguments(argv, message, capsys):
     with pytest.raises(SystemExit):
@@ -155,6 +157,10 @@ def test_khepera_command_reports_a_bad_rule_file(tmp_path, capsys):
         khepera.run(tmp_path / "o", conditions=("plain", "tuned"))
     with pytest.raises(ValueError, match=r"sensor_noise must be in \[0, 1\)"):
         khepera.run(tmp_path / "o", sensor_noise=1.0)
+    with pytest.raises(ValueError, match="noise must be one of frozen, redrawn"):
+        khepera.run(tmp_path / "o", sensor_noise=0.02, noise="fresh")
+    with pytest.raises(ValueError, match="noise='redrawn' needs sensor_noise > 0"):
+        khepera.run(tmp_path / "o", noise="redrawn")
 
 @pytest.mark.slow
 def test_demo_writes_figures(tmp_path, capsys):

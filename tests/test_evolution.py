@@ -223,6 +223,45 @@ def test_checkpoint_resume_is_bit_identical(tmp_path):
         evolve(3, fitness1, CFG1, generations=8, chunk=2, progress=False, checkpoint=path, resume=True)
 
 
+def probe(keys, pop):
+    # The key itself as the fitness: shows which key each individual got.
+    return jax.vmap(lambda k: jax.random.uniform(k))(keys)
+
+
+def noisy1(keys, pop):
+    return fitness1(pop) + 0.05 * probe(keys, pop)
+
+
+@pytest.mark.slow
+def test_keyed_fitness_gets_a_new_key_each_generation_shared_within_a_run(tmp_path):
+    last, h = evolve(4, probe, CFG1, generations=5, chunk=5, runs=2, progress=False, keyed=True)
+    # Every individual of a run: one key (common random numbers), in every generation.
+    f = np.asarray(last.fitness)
+    assert np.all(f == f[:, :1]) and np.all(h["fitness_std"] < 1e-6)
+    assert len(np.unique(h["best"])) == 10  # new every generation, its own for every run
+    # Sharded or not, resumed or not: the same keys, so the same bits. (The probe is exact: noisy1's
+    # own arithmetic, fused with its consumer, may round differently in a batch of another size.)
+    assert_same_bits((last, h), evolve(4, probe, CFG1, generations=5, chunk=5, runs=2, progress=False, keyed=True,
+                                       shard=False))
+    path = tmp_path / "ga.npz"
+    full = evolve(3, noisy1, CFG1, generations=4, chunk=2, runs=2, progress=False, keyed=True)
+    evolve(3, noisy1, CFG1, generations=2, chunk=2, runs=2, progress=False, keyed=True, checkpoint=path)
+    assert_same_bits(full, evolve(3, noisy1, CFG1, generations=4, chunk=2, runs=2, progress=False, keyed=True,
+                                  checkpoint=path, resume=True))
+    # The best's recorded fitness is one noisy evaluation: its own plus 0.05 x a draw in [0, 1).
+    excess = np.asarray(full[0].best_fitness) - np.asarray(fitness1(full[0].best))
+    assert np.all((excess > 0) & (excess < 0.05))
+    with pytest.raises(checkpoint.CheckpointError, match="different configuration"):
+        evolve(3, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False, checkpoint=path, resume=True)
+
+
+def test_keyed_fitness_refuses_finetuning():
+    from rfvjax.evolution import FinetuneConfig
+
+    with pytest.raises(ValueError, match="finetune needs a fixed fitness"):
+        evolve(0, noisy1, CFG1, generations=2, progress=False, keyed=True, finetune=FinetuneConfig())
+
+
 def test_mutation_schedule_formula_and_validation():
     s = MutationSchedule(final=0.25)
     assert s.factor(0, 8) == 1.0 and s.factor(4, 8) == 0.5 and s.factor(8, 8) == 0.25

@@ -183,3 +183,15 @@ def test_khepera_run_under_frozen_sensor_noise(tmp_path):
     # The noise is part of the task the checkpoints belong to: resuming with another is refused.
     with pytest.raises(ValueError, match="task"):
         khepera.run(tmp_path, sensor_noise=0.0, resume=True, **kw)
+    # Redrawn every generation: each run's best picked again under fresh draws, which then rank
+    # the runs and enter the rank test.
+    r = khepera.run(tmp_path / "r", sensor_noise=0.05, noise="redrawn", **{**kw, "generations": 2})
+    assert r["protocol"]["noise"] == "redrawn"
+    for c in r["conditions"].values():
+        assert "alone_equals_ga" not in c and all(0 <= i <= 2 for i in c["picked"])  # 1 + pop_size candidates
+        assert c["best_run"] == int(np.argmax(c["fitness_fresh_noise_per_run"]))
+        assert len(c["fitness_pick_per_run"]) == 2 and len(c["fitness_noise_free_per_run"]) == 2
+    assert r["comparison"]["what"].endswith("under fresh noise")
+    assert "redrawn every generation" in (tmp_path / "r" / "table.md").read_text()
+    with pytest.raises(ValueError, match="task"):
+        khepera.run(tmp_path / "r", sensor_noise=0.05, resume=True, **{**kw, "generations": 2})

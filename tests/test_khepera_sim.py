@@ -201,6 +201,19 @@ def test_noise_needs_a_key_and_is_reproducible():
     np.testing.assert_array_equal(fa, np.asarray(jax.jit(lambda p: sim.evaluate(WORLD2, SPEC, p, noisy,
                                                                                    jax.random.key(3)).fitness)(pop)))
     assert not np.array_equal(fa, np.asarray(jax.jit(sim.fitness_fn(WORLD2, SPEC, sim.TaskConfig(steps=80)))(pop)))
+    # Redrawn noise (a keyed fitness for evolve(keyed=True)): one key per individual; equal keys,
+    # equal noise; key[p] alone gives lane p what it gets in the batch.
+    keyed = jax.jit(sim.fitness_fn(WORLD2, SPEC, noisy, redraw=True))
+    k3, k4 = jax.random.key(3), jax.random.key(4)
+    np.testing.assert_array_equal(np.asarray(keyed(jnp.stack([k3, k3]), pop)), fa)
+    mixed = np.asarray(keyed(jnp.stack([k3, k4]), pop))
+    assert mixed[0] == fa[0] and mixed[1] != fa[1]
+    lone = jax.tree.map(lambda a: a[1:], pop)
+    assert float(sim.evaluate(WORLD2, SPEC, lone, noisy, jnp.stack([k4])).fitness[0]) == mixed[1]
+    with pytest.raises(ValueError, match="one per individual"):
+        sim.evaluate(WORLD2, SPEC, pop, noisy, jnp.stack([k3, k3, k4]))
+    with pytest.raises(ValueError, match="redraw=True needs noise"):
+        sim.fitness_fn(WORLD2, SPEC, CFG80, redraw=True)
     f = jax.jit(lambda key: sim.run_policy(WORLD2, policies.braitenberg, policies.MEMORY0, noisy, key)[0])
     a, b, c = f(jax.random.key(1)), f(jax.random.key(1)), f(jax.random.key(2))
     np.testing.assert_array_equal(a, b)

@@ -19,6 +19,10 @@ from rfvjax.evolution.ga import GAConfig, GAParams, ask, default_params, init, r
 from rfvjax.evolution.schedule import MutationSchedule
 from rfvjax.ordered import first, twice
 
+# fold_in(tell key, EVAL_STREAM): a keyed fitness's key for the generation. Folded rather than
+# split off, so the GA's keys (and every run without a keyed fitness) stay what they were.
+EVAL_STREAM = 0xE7A1
+
 __all__ = ["evolve", "make_chunk", "make_refine", "per_device", "shard_runs"]
 
 
@@ -48,7 +52,8 @@ def per_device(fn, devices: int):
 
 
 @functools.lru_cache(maxsize=64)
-def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, devices: int = 1):
+def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, devices: int = 1,
+               keyed: bool = False):
     """A jitted function advancing the carry (state, params, key) by ``length`` generations.
 
     With ``runs`` the carry has a leading runs axis: ``ask`` and ``tell`` are vmapped over it,
@@ -58,14 +63,26 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
     ``devices > 1`` the runs axis is split over devices with ``shard_map``, each device
     advancing its own runs through the whole chunk.
 
+    With ``keyed`` the fitness function is called as ``fitness_fn(keys, population)``: ``keys``
+    holds one typed key per individual, the same for every individual of a run (common random
+    numbers within a generation) and new every generation. It is folded from the generation's
+    ``tell`` key, so the GA's own stream, and every unkeyed run, stays what it was.
+
     Cached on its (hashable) arguments, so repeated ``evolve`` calls with the same fitness
     function and configuration compile nothing new.
     """
 
-    def flat_fitness(pop, real):
+    def eval_keys(k_tell, P):
+        return jnp.broadcast_to(jax.random.fold_in(k_tell, EVAL_STREAM), (P,))
+
+    def evaluate(keys, pop):
+        return fitness_fn(keys, pop) if keyed else fitness_fn(pop)
+
+    def flat_fitness(k_tell, pop, real):
         # Only the first ``real`` runs are evaluated: the others are copies (see chunk).
         first = jax.tree.map(lambda a: a[:real].reshape((-1,) + a.shape[2:]), pop)
-        fit = fitness_fn(first).reshape(real, -1)
+        keys = jax.vmap(lambda k: eval_keys(k, pop.sites.shape[1]))(k_tell[:real]).reshape(-1)
+        fit = evaluate(keys, first).reshape(real, -1)
         R = pop.sites.shape[0]
         return fit if R == real else jnp.concatenate([fit] * (R // real))
 
@@ -74,11 +91,12 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
         if not runs:
             key, k_ask, k_tell = jax.random.split(key, 3)
             pop, state = ask(k_ask, state, params, config)
-            state, metrics = tell(k_tell, pop, fitness_fn(pop), state, params, config)
+            fit = evaluate(eval_keys(k_tell, config.pop_size), pop)
+            state, metrics = tell(k_tell, pop, fit, state, params, config)
             return (state, params, key), metrics
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(key)
         pop, state = jax.vmap(lambda k, s, p: ask(k, s, p, config))(keys[:, 1], state, params)
-        fit = flat_fitness(pop, real or key.shape[0])
+        fit = flat_fitness(keys[:, 2], pop, real or key.shape[0])
         state, metrics = jax.vmap(lambda k, pp, f, s, p: tell(k, pp, f, s, p, config))(keys[:, 2], pop, fit, state,
                                                                                         params)
         return (state, params, keys[:, 0]), metrics
@@ -149,7 +167,7 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
            generations: int = 100, *, runs: int | None = None, chunk: int = 10, apriori: Controller | None = None,
            checkpoint: str | Path | None = None, resume: bool = False, progress: bool = True, shard: bool = True,
            finetune: FinetuneConfig | None = None, task: dict | None = None,
-           schedule: MutationSchedule | None = None):
+           schedule: MutationSchedule | None = None, keyed: bool = False):
     """Runs the GA.
 
     Args:
@@ -175,6 +193,12 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
       schedule: mutation scales that shrink over the run (a tuned GA, see
         :mod:`rfvjax.evolution.schedule`), applied to ``params`` at the start of every chunk;
         None keeps them fixed, as the paper does.
+      keyed: call ``fitness_fn(keys, population)`` with a fresh key every generation (one per
+        individual, the same within a run: see :func:`make_chunk`), for a fitness that draws
+        noise anew each generation. Elites are re-evaluated under each generation's draw, but
+        ``best_fitness`` is the best single noisy evaluation ever seen, biased upwards: score
+        the returned best anew under fresh keys. Bit-identical on resume like any run; not
+        with ``finetune``, whose gradients need a fixed fitness.
 
     Returns:
       (final carry state, history): ``state`` is a :class:`GAState` (with a leading runs axis
@@ -185,6 +209,8 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         raise ValueError("generations and chunk must be >= 1")
     if runs is not None and runs < 1:
         raise ValueError("runs must be >= 1")
+    if keyed and finetune is not None:
+        raise ValueError("finetune needs a fixed fitness; a keyed (noisy) fitness_fn changes every generation")
     params = default_params() if params is None else params
     key = _key(key)
     k_init, k_run = jax.random.split(key)
@@ -201,15 +227,15 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
     ft_meta = None if finetune is None else finetune.meta()
     sched_meta = None if schedule is None else schedule.meta()
     meta = {"generations": generations, "runs": runs, "chunk": chunk, "pop_size": config.pop_size, "finetune": ft_meta,
-            "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta}
+            "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta, "keyed": keyed}
     if checkpoint is not None and resume and Path(checkpoint).exists():
         expect = {"chunk": chunk, "runs": runs, "finetune": ft_meta, "pop_size": config.pop_size,
-                  "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta}
+                  "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta, "keyed": keyed}
         # Checkpoints written before the out-of-hull option existed used the one rule there was,
         # and those written before task settings or schedules existed had none.
         carry, done, history, _ = ckpt.load(checkpoint, carry, expect=expect,
                                             missing={"out_of_hull": delaunay.LEGACY_OUT_OF_HULL, "task": None,
-                                                     "schedule": None})
+                                                     "schedule": None, "keyed": False})
         history = {k: list(np.moveaxis(v, -1, 0)) for k, v in history.items()}
     devices = _devices(runs, shard)
     carry = shard_runs(carry, devices)
@@ -227,7 +253,7 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
             p = per_run(jax.tree.map(jnp.asarray, schedule.apply(params, done, generations)))
             carry = shard_runs((carry[0], p, carry[2]), devices)
         compiled = make_chunk.cache_info().misses
-        step = make_chunk(fitness_fn, config, n, runs is not None, devices)
+        step = make_chunk(fitness_fn, config, n, runs is not None, devices, keyed)
         clock = None
         if bar is not None and first_chunk and make_chunk.cache_info().misses > compiled:
             # A new chunk compiles before its first generation (minutes for closed-loop tasks):

@@ -54,9 +54,13 @@ FIGURE_SCENARIO = "LRR"  # held out; left first, so the signal must be forgotten
 NAMES = {"input_names": ["L", "C", "R", "B", "G"], "output_names": ["v1", "v2"], "internal_names": ["y1"]}
 LIGHT_SEEN = 0.0  # a lamp counts as seen when the mean light input is above this
 # fold_in(key(seed), NOISE_STREAM): the frozen sensor noise's key (conditions use 0, 1); + 1 the
-# fresh draws the bests are re-evaluated under, + 2 the final evaluation's noise.
+# fresh draws the bests are re-evaluated under, + 2 the final evaluation's noise, + 3 the draws
+# that pick a redrawn-noise run's best (apart from + 1, so the reported figure is not the one it
+# was picked on).
 NOISE_STREAM = 1000
 FRESH_DRAWS = 8  # fresh noise realisations per best
+NOISE_MODES = ("frozen", "redrawn")
+PICK_CANDIDATES = 5  # redrawn noise: the final population's best by their last noisy fitness, and the best ever
 
 
 def lamp_flag(light, leaves, threshold: float = LIGHT_SEEN) -> np.ndarray:
@@ -141,8 +145,11 @@ def table2(summaries, *, benchmark: bool = False) -> str:
         for cond, r in s["conditions"].items():
             f, b = r["fitness"], r["best_controller"]
             where = [f"{arena} arena"] if arena else []
-            if pr.get("sensor_noise"):  # evolved under frozen sensor noise: ours, not the paper's protocol
-                where.append(f"evolved under sensor noise {pr['sensor_noise']:g}")
+            if pr.get("sensor_noise"):  # evolved under sensor noise: ours, not the paper's protocol
+                redrawn = pr.get("noise") == "redrawn"  # summaries from before redrawn noise: frozen
+                where.append(f"evolved under sensor noise {pr['sensor_noise']:g}"
+                             + (" redrawn every generation; GA figures: best single noisy evaluations"
+                                if redrawn else ""))
             name = f"rfvjax {CONDITIONS[cond]}" + (f" ({', '.join(where)})" if where else "")
             ours.append([name if benchmark else f"**{name}**", rxg, f"{f['mean']:.4f}", f"{f['best']:.4f}",
                          f"{f['var']:.4f}", _std(f), f"{b['held_out_turns_correct']:.0%}",
@@ -188,7 +195,8 @@ def comparison_line(c: dict) -> str:
 def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int = REDUCED["generations"],
         seed: int = 0, pop_size: int = 50, chunk: int = 5, apriori=None, conditions=("plain", "apriori"),
         steps: int = 500, eval_steps: int = 800, resume: bool = False, progress: bool = True,
-        arena: str = "paper", out_of_hull: str | None = None, sensor_noise: float = 0.0) -> dict:
+        arena: str = "paper", out_of_hull: str | None = None, sensor_noise: float = 0.0,
+        noise: str = "frozen") -> dict:
     """Runs the protocol for each condition and writes the results folder; returns the summary.
 
     The defaults are a reduced protocol (:data:`REDUCED`; :data:`FULL` is the paper's);
@@ -210,6 +218,12 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         re-evaluated without it (``fitness_noise_free``) and under fresh noise
         (``fitness_fresh_noise``), and the final evaluation on all eight scenarios takes fresh
         noise too.
+      noise: ``"frozen"`` (above) or ``"redrawn"``: the noise is drawn anew every generation
+        (the same for every individual of a run; ``evolve(..., keyed=True)``), so no controller
+        can be tuned to one realisation. The GA's best-ever figure is then its luckiest single
+        evaluation, so each run's best is picked again: among the best ever and the final
+        population's best :data:`PICK_CANDIDATES` - 1, the highest mean over :data:`FRESH_DRAWS`
+        draws of a stream of its own; it is reported under other fresh draws.
     """
     if runs < 1 or generations < 1 or pop_size < 2 or chunk < 1 or steps < 1 or eval_steps < 1:
         raise ValueError("runs, generations, chunk, steps and eval_steps must be >= 1 and pop_size >= 2")
@@ -220,6 +234,11 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         raise ValueError(f"arena must be one of {', '.join(ARENAS)}, got {arena!r}")
     if not (0 <= sensor_noise < 1):
         raise ValueError(f"sensor_noise must be in [0, 1), got {sensor_noise!r}")
+    if noise not in NOISE_MODES:
+        raise ValueError(f"noise must be one of {', '.join(NOISE_MODES)}, got {noise!r}")
+    if noise == "redrawn" and not sensor_noise:
+        raise ValueError("noise='redrawn' needs sensor_noise > 0 (there is nothing to redraw)")
+    redraw = noise == "redrawn"
     import jax
     import matplotlib
 
@@ -240,21 +259,27 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     world = sim.make_world(train)
     # One function object: one compilation. Its own stream of the seed for the frozen noise, so
     # the GA's keys are those of a noise-free run.
-    noise_key = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM) if sensor_noise else None
+    noise_key = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM) if sensor_noise and not redraw else None
     train_config = sim.TaskConfig(steps=steps, sensor_noise=sensor_noise)
-    fitness = sim.fitness_fn(world, spec, train_config, key=noise_key)
+    fitness = sim.fitness_fn(world, spec, train_config, key=noise_key, redraw=redraw)
     bound = sim.fitness_bound(train, steps)
     config = GAConfig(spec, pop_size=pop_size, maximize=True, init_rules=(spec.n_rule_inputs + 1, 16))
     print(f"Khepera light-signal task ({arena} arena): {', '.join(conditions)}; {runs} runs x {generations} "
           f"generations, "
           f"population {pop_size}, {len(train)} scenarios x {steps} steps"
-          + (f", sensor noise {sensor_noise} (frozen)" if sensor_noise else "") + f", on {len(jax.devices())} "
+          + (f", sensor noise {sensor_noise} ({noise})" if sensor_noise else "") + f", on {len(jax.devices())} "
           f"{jax.devices()[0].platform} device(s); results go to {out.resolve()}")
     compile_s = compile_clock()
-    res, best, curves, walls = _protocol(out, fitness, config, conditions, apriori_ctrl, seed=seed, runs=runs,
-                                         generations=generations, chunk=chunk, resume=resume, progress=progress,
-                                         task={"sensor_noise": sensor_noise} if sensor_noise else None)
-    _reevaluate_alone(fitness, best, res, conditions, runs)
+    # A frozen-noise task records only its level, as it did before redrawn noise existed.
+    task = None if not sensor_noise else {"sensor_noise": sensor_noise, **({"noise": noise} if redraw else {})}
+    res, best, curves, walls, finals = _protocol(out, fitness, config, conditions, apriori_ctrl, seed=seed, runs=runs,
+                                                 generations=generations, chunk=chunk, resume=resume,
+                                                 progress=progress, task=task, keyed=redraw)
+    if redraw:
+        pick = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM + 3)
+        _pick_under_fresh_noise(world, spec, train_config, pick, finals, best, res, conditions, runs)
+    else:
+        _reevaluate_alone(fitness, best, res, conditions, runs)
     eval_config, eval_key = sim.TaskConfig(steps=eval_steps, sensor_noise=sensor_noise), None
     if sensor_noise:
         _reevaluate_noise_free(sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps)), best, res, conditions, runs)
@@ -273,11 +298,15 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         i = res[cond]["best_run"]
         rules.save(out / f"best_{cond}.json", spec, jax.tree.map(lambda a: a[i], best[cond]), names=NAMES,
                    description=f"best of {runs} runs x {generations} generations ({CONDITIONS[cond]}), run {i}; "
-                               f"training fitness {res[cond]['fitness_alone_per_run'][i]:.4f} alone, "
-                               f"{res[cond]['fitness_per_run'][i]:.4f} in the GA")
+                               + (f"training fitness {res[cond]['fitness_fresh_noise_per_run'][i]:.4f} under "
+                                  f"fresh noise, picked from its run (the GA's noisy best ever "
+                                  f"{res[cond]['fitness_per_run'][i]:.4f})" if redraw else
+                                  f"training fitness {res[cond]['fitness_alone_per_run'][i]:.4f} alone, "
+                                  f"{res[cond]['fitness_per_run'][i]:.4f} in the GA"))
     _figures(out, res, curves, tr, everything, conditions, runs=runs, generations=generations, eval_steps=eval_steps,
              light_seen=light_seen)
     protocol = {"arena": arena, "runs": runs, "generations": generations, "pop_size": pop_size, "seed": seed,
+                **({"noise": noise} if sensor_noise else {}),
                 **ga_settings(config),
                 "capacity": spec.capacity, "init_rules": list(config.init_rules), "train": list(TRAIN),
                 "held_out": list(HELD_OUT), "steps": steps, "eval_steps": eval_steps, "sensor_noise": sensor_noise,
@@ -287,9 +316,10 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     summary = _summary(protocol, res, bound, walls, compile_s)
     if set(conditions) == set(CONDITIONS) and runs >= 2:
         # The paper's claim, tested: the a-priori condition scores higher and varies less.
-        summary["comparison"] = {"what": "RFV + a-priori (b) against RFV (a): each run's best fitness, re-evaluated "
-                                         "alone", **compare(res["plain"]["fitness_alone_per_run"],
-                                                            res["apriori"]["fitness_alone_per_run"])}
+        fig = _run_figure(res["plain"])
+        what = "under fresh noise" if fig == "fitness_fresh_noise_per_run" else "re-evaluated alone"
+        summary["comparison"] = {"what": f"RFV + a-priori (b) against RFV (a): each run's best fitness, {what}",
+                                 **compare(res["plain"][fig], res["apriori"][fig])}
     atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     table = table2([summary]) + "\n"
     if "comparison" in summary:
@@ -316,14 +346,15 @@ def _summary(protocol, res, bound, walls, compile_s) -> dict:
 
 
 def _protocol(out, fitness, config, conditions, apriori, *, seed, runs, generations, chunk, resume, progress,
-              task=None):
+              task=None, keyed=False):
     """The GA runs of each condition, checkpointed in ``out``: per condition its results so far,
-    its runs' best controllers, best-so-far curves (runs, generations) and wall seconds."""
+    its runs' best controllers, best-so-far curves (runs, generations), wall seconds and final
+    (population, fitness)."""
     import jax
 
     from rfvjax.evolution import evolve
 
-    res, best, curves, walls = {}, {}, {}, {}
+    res, best, curves, walls, finals = {}, {}, {}, {}, {}
     for k, cond in enumerate(conditions):
         t0 = time.perf_counter()
         if progress:
@@ -333,7 +364,7 @@ def _protocol(out, fitness, config, conditions, apriori, *, seed, runs, generati
         state, hist = evolve(ckey, fitness, config, generations=generations,
                              runs=runs, chunk=chunk, apriori=apriori if cond == "apriori" else None,
                              checkpoint=out / f"checkpoint_{cond}.npz", resume=resume, progress=progress,
-                             task=task)
+                             task=task, keyed=keyed)
         walls[cond] = time.perf_counter() - t0
         fit = np.asarray(state.best_fitness, np.float64)
         res[cond] = {"fitness": stats(fit, maximize=True), "fitness_per_run": fit.tolist(),
@@ -341,7 +372,48 @@ def _protocol(out, fitness, config, conditions, apriori, *, seed, runs, generati
                      "wall_time_s": walls[cond], "rules_per_run": np.asarray(state.best.active).sum(1).tolist()}
         best[cond] = state.best
         curves[cond] = np.maximum.accumulate(np.asarray(hist["best"], np.float64), axis=1)
-    return res, best, curves, walls
+        finals[cond] = (state.population, state.fitness)
+    return res, best, curves, walls, finals
+
+
+def _run_figure(r) -> str:
+    """The per-run figure that picks a condition's best controller and enters the comparison:
+    the mean under fresh noise where the GA's own figure is a noisy one (redrawn noise), else
+    the best re-evaluated alone."""
+    return "fitness_alone_per_run" if "fitness_alone_per_run" in r else "fitness_fresh_noise_per_run"
+
+
+def _pick_under_fresh_noise(world, spec, config, key, finals, best, res, conditions, runs,
+                            draws: int = FRESH_DRAWS) -> None:
+    """Redrawn noise: replaces each run's best ever (its luckiest noisy evaluation) by the
+    candidate with the highest mean over ``draws`` fresh draws: the best ever and the final
+    population's best :data:`PICK_CANDIDATES` - 1 by their last fitness. Records the pick
+    (``picked``: 0 is the best ever, i > 0 the final population's i-th best) and its mean
+    (``fitness_pick``)."""
+    import jax
+
+    from rfvjax.controller import Controller
+    from rfvjax.tasks.khepera import sim
+
+    cands = []
+    for cond in conditions:
+        pop, fit = finals[cond]
+        C = 1 + min(PICK_CANDIDATES - 1, np.shape(fit)[1])  # fewer in a population smaller than that
+        order = np.argsort(-np.asarray(fit), axis=1, kind="stable")[:, :C - 1]  # (runs, C - 1)
+        top = jax.tree.map(lambda a: np.asarray(a)[np.arange(runs)[:, None], order], pop)
+        both = jax.tree.map(lambda b, t: np.concatenate([np.asarray(b)[:, None], t], axis=1), best[cond], top)
+        cands.append(jax.tree.map(lambda a: a.reshape((runs * C,) + a.shape[2:]), both))
+    pop = Controller(*(jax.numpy.asarray(a) for a in jax.tree.map(lambda *a: np.concatenate(a), *cands)))
+    ev = jax.jit(lambda k: sim.evaluate(world, spec, pop, config, k).fitness)
+    f = np.mean([np.asarray(ev(jax.random.fold_in(key, i)), np.float64) for i in range(draws)], axis=0)
+    for k, cond in enumerate(conditions):
+        per = f[k * runs * C:(k + 1) * runs * C].reshape(runs, C)
+        i = np.argmax(np.nan_to_num(per, nan=-np.inf), axis=1)
+        block = jax.tree.map(lambda a: np.asarray(a)[k * runs * C:(k + 1) * runs * C].reshape((runs, C) + a.shape[1:]),
+                             pop)
+        best[cond] = Controller(*(jax.numpy.asarray(a[np.arange(runs), i]) for a in block))
+        res[cond].update({"picked": i.tolist(), "fitness_pick_per_run": per[np.arange(runs), i].tolist(),
+                          "rules_per_run": np.asarray(best[cond].active).sum(1).tolist()})
 
 
 def _reevaluate_alone(fitness, best, res, conditions, runs) -> None:
@@ -418,11 +490,13 @@ def _evaluate_all(spec, everything, best, conditions, config, key=None):
 
 def _analyse_conditions(res, ev, tr, everything, held_out, conditions, runs, light_seen=LIGHT_SEEN) -> None:
     """Adds to ``res`` the turns and semantics of every run's best, and picks each condition's
-    best controller: the one that is best when run alone, not the luckiest in a batch."""
+    best controller: the one that is best when run alone, not the luckiest in a batch (under
+    fresh noise, where the GA's noise was redrawn)."""
     for k, cond in enumerate(conditions):
         rows = range(k * runs, (k + 1) * runs)
         analyses = [_analyse(everything, {n: tr[n][i] for n in tr}, held_out, light_seen) for i in rows]
-        i = int(np.argmax(res[cond]["fitness_alone_per_run"]))
+        # NaN (a diverged rollout, were there one) is the worst, never the best.
+        i = int(np.argmax(np.nan_to_num(np.asarray(res[cond][_run_figure(res[cond])], float), nan=-np.inf)))
         res[cond].update({
             "best_run": i, "best_controller": analyses[i],
             "held_out_turns_correct_mean": float(np.mean([a["held_out_turns_correct"] for a in analyses])),

@@ -41,6 +41,7 @@ controllers' inference runs in the same ``lax.scan`` (:func:`rfvjax.controller.p
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -275,15 +276,22 @@ def _loop(world: World, config: TaskConfig, record: bool):
     return observe, advance
 
 
+def _typed(key):
+    if key is None:
+        return jax.random.key(0)
+    if not jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
+        return jax.random.wrap_key_data(key)
+    return key
+
+
 def _scenario_keys(key, sid, E: int):
     """Noise keys by scenario, not by slot: every robot on scenario ``e`` gets the same noise
     (common random numbers), so a controller's noisy fitness depends on its task alone and
-    never on where it sits in the population."""
-    if key is None:
-        key = jax.random.key(0)
-    elif not jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
-        key = jax.random.wrap_key_data(key)
-    return jax.random.split(key, E)[sid]
+    never on where it sits in the population. A (P,) array of keys gives individual ``p`` the
+    scenario keys of ``key[p]`` (equal keys, equal noise): a keyed GA hands each run its own."""
+    if key.ndim == 0:
+        return jax.random.split(key, E)[sid]
+    return jax.vmap(lambda k: jax.random.split(k, E))(key).reshape(-1)
 
 
 def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskConfig = TaskConfig(),
@@ -302,11 +310,14 @@ def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskCo
     if config.noisy and key is None:
         raise ValueError("a TaskConfig with noise needs an explicit key")
     P, E = pop.sites.shape[0], world.start.shape[0]
+    key = _typed(key)
+    if key.ndim not in (0, 1) or (key.ndim == 1 and key.shape[0] != P):
+        raise ValueError(f"key must be one key or one per individual ({P}), got shape {key.shape}")
     if P * E == 1:
         # XLA squeezes a batch of one robot away and compiles mjx.step for it with other
         # kernels (other bits); a lone robot runs as two identical ones instead, so its fitness
         # is the one it gets in any batch.
-        return first(evaluate(world, spec, twice(pop), config, key, record=record))
+        return first(evaluate(world, spec, twice(pop), config, key if key.ndim == 0 else twice(key), record=record))
     rep = jax.tree.map(lambda a: jnp.repeat(a, E, axis=0), pop)
     sid = jnp.tile(jnp.arange(E, dtype=jnp.int32), P)
     env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(key, sid, E))
@@ -330,7 +341,8 @@ def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskCo
     return Evaluation(fmean(per, 1), per, ~envT.alive.reshape(P, E), traj)
 
 
-def fitness_fn(world: World, spec: ControllerSpec, config: TaskConfig = TaskConfig(), key: jax.Array | None = None):
+def fitness_fn(world: World, spec: ControllerSpec, config: TaskConfig = TaskConfig(), key: jax.Array | None = None,
+               *, redraw: bool = False):
     """A fitness function for :func:`rfvjax.evolution.evolve`: population -> (P,) fitness (maximise).
 
     With noise in ``config``, ``key`` is required and fixes one noise realisation per scenario
@@ -340,7 +352,17 @@ def fitness_fn(world: World, spec: ControllerSpec, config: TaskConfig = TaskConf
     noise at all: in the paper arena a centred robot's side and back sensors read exactly 0, so
     noise-free inputs lie on the face L = R = B = 0 of the input cube, where only sites on that
     face (the a-priori rules) carry membership (docs/khepera.md).
+
+    With ``redraw`` (and noise) the function is keyed instead, ``(keys, population) -> (P,)``
+    with one key per individual, for ``evolve(..., keyed=True)``: the noise is drawn anew every
+    generation (the same within a run), so a controller cannot be tuned to one realisation.
     """
+    if redraw:
+        if not config.noisy:
+            raise ValueError("redraw=True needs noise in the TaskConfig")
+        if key is not None:
+            raise ValueError("with redraw=True the keys come with every call; pass no key=")
+        return functools.partial(_keyed_fitness, world, spec, config)
     if config.noisy and key is None:
         raise ValueError("a noisy fitness_fn needs key= (one frozen noise realisation per scenario); "
                          "or use evaluate() with a key of its own per call")
@@ -349,6 +371,10 @@ def fitness_fn(world: World, spec: ControllerSpec, config: TaskConfig = TaskConf
         return evaluate(world, spec, pop, config, key if config.noisy else None).fitness
 
     return fitness
+
+
+def _keyed_fitness(world, spec, config, keys, pop):
+    return evaluate(world, spec, pop, config, keys).fitness
 
 
 def fitness_bound(scenarios, steps: int = 500) -> np.ndarray:
@@ -410,7 +436,7 @@ def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(),
         doubled = world._replace(**twice({f: getattr(world, f) for f in _PER_SCENARIO}))
         return first(run_policy(doubled, policy, mem, config, key, memory_per_scenario=memory_per_scenario))
     sid = jnp.arange(E, dtype=jnp.int32)
-    env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(key, sid, E))
+    env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(_typed(key), sid, E))
     observe, advance = _loop(world, config, True)
     mem0 = memory0 if memory_per_scenario else jax.tree.map(lambda a: jnp.broadcast_to(a, (E,) + jnp.shape(a)),
                                                             memory0)
