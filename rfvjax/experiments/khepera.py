@@ -393,27 +393,34 @@ def _pick_under_fresh_noise(world, spec, config, key, finals, best, res, conditi
     import jax
 
     from rfvjax.controller import Controller
-    from rfvjax.tasks.khepera import sim
 
-    cands = []
+    pop_size = np.shape(finals[conditions[0]][1])[1]  # every condition has the same population size
+    C = 1 + min(PICK_CANDIDATES - 1, pop_size)  # fewer in a population smaller than that
+    cands = []  # (conditions, runs, C, ...) per leaf
     for cond in conditions:
         pop, fit = finals[cond]
-        C = 1 + min(PICK_CANDIDATES - 1, np.shape(fit)[1])  # fewer in a population smaller than that
         order = np.argsort(-np.asarray(fit), axis=1, kind="stable")[:, :C - 1]  # (runs, C - 1)
         top = jax.tree.map(lambda a: np.asarray(a)[np.arange(runs)[:, None], order], pop)
-        both = jax.tree.map(lambda b, t: np.concatenate([np.asarray(b)[:, None], t], axis=1), best[cond], top)
-        cands.append(jax.tree.map(lambda a: a.reshape((runs * C,) + a.shape[2:]), both))
-    pop = Controller(*(jax.numpy.asarray(a) for a in jax.tree.map(lambda *a: np.concatenate(a), *cands)))
-    ev = jax.jit(lambda k: sim.evaluate(world, spec, pop, config, k).fitness)
-    f = np.mean([np.asarray(ev(jax.random.fold_in(key, i)), np.float64) for i in range(draws)], axis=0)
+        cands.append(jax.tree.map(lambda b, t: np.concatenate([np.asarray(b)[:, None], t], axis=1), best[cond], top))
+    cands = jax.tree.map(lambda *a: np.stack(a), *cands)
+    flat = Controller(*(jax.numpy.asarray(a.reshape((-1,) + a.shape[3:])) for a in cands))
+    per_cond = _mean_under_fresh_noise(world, spec, flat, config, key, draws).reshape(len(conditions), runs, C)
     for k, cond in enumerate(conditions):
-        per = f[k * runs * C:(k + 1) * runs * C].reshape(runs, C)
-        i = np.argmax(np.nan_to_num(per, nan=-np.inf), axis=1)
-        block = jax.tree.map(lambda a: np.asarray(a)[k * runs * C:(k + 1) * runs * C].reshape((runs, C) + a.shape[1:]),
-                             pop)
-        best[cond] = Controller(*(jax.numpy.asarray(a[np.arange(runs), i]) for a in block))
-        res[cond].update({"picked": i.tolist(), "fitness_pick_per_run": per[np.arange(runs), i].tolist(),
+        i = np.argmax(np.nan_to_num(per_cond[k], nan=-np.inf), axis=1)
+        best[cond] = Controller(*(jax.numpy.asarray(a[k, np.arange(runs), i]) for a in cands))
+        res[cond].update({"picked": i.tolist(), "fitness_pick_per_run": per_cond[k, np.arange(runs), i].tolist(),
                           "rules_per_run": np.asarray(best[cond].active).sum(1).tolist()})
+
+
+def _mean_under_fresh_noise(world, spec, pop, config, key, draws: int) -> np.ndarray:
+    """Each controller of ``pop`` on the training scenarios: the mean fitness (P,) over
+    ``draws`` noise realisations, ``fold_in(key, i)`` for i < ``draws``."""
+    import jax
+
+    from rfvjax.tasks.khepera import sim
+
+    ev = jax.jit(lambda k: sim.evaluate(world, spec, pop, config, k).fitness)
+    return np.mean([np.asarray(ev(jax.random.fold_in(key, i)), np.float64) for i in range(draws)], axis=0)
 
 
 def _reevaluate_alone(fitness, best, res, conditions, runs) -> None:
@@ -463,13 +470,7 @@ def _stacked(best, conditions):
 def _reevaluate_fresh_noise(world, spec, config, key, best, res, conditions, runs, draws: int = FRESH_DRAWS) -> None:
     """Adds to ``res`` each run's best on the training scenarios under ``draws`` noise
     realisations it never met (``fitness_fresh_noise``: the mean over draws, per run)."""
-    import jax
-
-    from rfvjax.tasks.khepera import sim
-
-    pop = _stacked(best, conditions)
-    ev = jax.jit(lambda k: sim.evaluate(world, spec, pop, config, k).fitness)
-    f = np.mean([np.asarray(ev(jax.random.fold_in(key, i)), np.float64) for i in range(draws)], axis=0)
+    f = _mean_under_fresh_noise(world, spec, _stacked(best, conditions), config, key, draws)
     for k, cond in enumerate(conditions):
         per = f[k * runs:(k + 1) * runs]
         res[cond].update({"fitness_fresh_noise": {**stats(per, maximize=True), "draws": draws},
