@@ -436,6 +436,58 @@ def test_batched_queries_equal_queries_one_at_a_time_bit_for_bit(x64):
         np.testing.assert_array_equal(np.asarray(_info(sites, active, x[::-1])[0]), np.asarray(mu)[::-1])
 
 
+def _control_flow(jaxpr) -> dict:
+    """How many ``while`` loops and ``cond`` branches a jaxpr holds, through every sub-jaxpr."""
+    count = {"while": 0, "cond": 0}
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name in count:
+            count[eqn.primitive.name] += 1
+        for sub in jax.core.jaxprs_in_params(eqn.params):
+            for k, v in _control_flow(sub).items():
+                count[k] += v
+    return count
+
+
+def _vmap_case():
+    rng = np.random.default_rng(11)
+    sites, active = _padded(rng.random((10, 3)), cap=12)
+    sites, active = jnp.asarray(sites, jnp.float32), jnp.asarray(active)
+    x = jnp.asarray(rng.random((40, 3)), jnp.float32)
+    rb = delaunay.prepare(sites, active)
+    return rng, x, lambda q: delaunay.query(rb, q, chunk=16)
+
+
+def test_vmap_over_single_queries_traces_to_the_batched_search():
+    """``jax.vmap`` of a one-query call traces to the batched search, not to a lane-by-lane
+    batching of its loops and branches (5-10x slower): the same loops and branches as the
+    batched call. Batched naively, every cond on a per-lane flag would become a select that
+    runs both sides."""
+    _, x, one = _vmap_case()
+    batched = _control_flow(jax.make_jaxpr(one)(x).jaxpr)
+    assert _control_flow(jax.make_jaxpr(jax.vmap(one))(x).jaxpr) == batched and batched["cond"] > 0
+
+
+@_SLOW
+def test_vmap_over_single_queries_gives_the_batched_bits_and_gradients():
+    """What the vmap rule returns: the batched call's bits, gradients through the readout equal
+    to lone ones, and a population of rule bases with a query each under one vmap."""
+    rng, x, one = _vmap_case()
+    np.testing.assert_array_equal(np.asarray(jax.jit(jax.vmap(one))(x)), np.asarray(one(x)))
+    c = jnp.asarray(rng.normal(size=12), jnp.float32)
+    grad = jax.grad(lambda q: jnp.dot(c, one(q)))
+    g = jax.jit(jax.vmap(grad))(x[:3])
+    lone = jax.jit(grad)
+    for i in range(3):
+        np.testing.assert_array_equal(np.asarray(g[i]), np.asarray(lone(x[i])))
+    assert np.abs(np.asarray(g)).max() > 0
+    pop = jnp.asarray(rng.random((3, 12, 3)), jnp.float32)
+    act = jnp.asarray(np.arange(12) < np.array([[5], [9], [12]]))
+    rbs = jax.vmap(delaunay.prepare)(pop, act)
+    mus = jax.vmap(lambda r, q: delaunay.query(r, q, chunk=16))(rbs, x[:3])
+    for p in range(3):
+        np.testing.assert_array_equal(np.asarray(mus[p]), np.asarray(membership(pop[p], act[p], x[p])))
+
+
 @pytest.mark.slow
 def test_prepared_queries_equal_membership_bit_for_bit():
     """prepare once, query many times: membership's bits, for batches (chunked too), a lone

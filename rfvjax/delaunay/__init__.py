@@ -61,6 +61,12 @@ sites are active:
   compacted batch solvers resume a lane's pivots exactly, so every lane follows the pivot path
   it would follow alone.
 
+* ``jax.vmap`` over single queries is the batched search: the search has a vmap rule
+  (``jax.custom_batching.custom_vmap``) that folds the vmapped axis into its query axis, so
+  the solver's loops and branches are not batched lane by lane (that ran 5-10x slower). The
+  rule sits around the search only, which has no gradient; memberships stay differentiable
+  through the readout.
+
 Everything here is pure and traceable; jit and vmap are the caller's.
 
 Modules, one concept each: :mod:`~rfvjax.delaunay.lp` (the programme and its types),

@@ -11,7 +11,7 @@ import numpy as np
 
 from rfvjax.delaunay.anchors import Anchors, build_anchors, solve_chunk
 from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, SiteSet, build, check_out_of_hull, rhs
-from rfvjax.delaunay.readout import weights
+from rfvjax.delaunay.readout import basis_memberships
 from rfvjax.delaunay.simplex import solve_primal
 from rfvjax.delaunay.tracking import track
 from rfvjax.ordered import first, fsum, matvec, twice
@@ -52,40 +52,90 @@ def _prepare(sites, active, out_of_hull) -> Prepared:
     return Prepared(ss, build_anchors(ss, sites, active))
 
 
-def _solve_queries(prepared: Prepared, x, chunk, outside=False):
+class _Found(NamedTuple):
+    """What the search for queries' optimal bases returns: enough to read memberships off."""
+
+    basis: jax.Array  # (Q, n+1) int32
+    Binv: jax.Array  # (Q, n+1, n+1)
+    converged: jax.Array  # (Q,) bool
+    pivots: jax.Array  # (Q,) int32
+
+
+def _search_impl(prepared: Prepared, flat, chunk) -> _Found:
+    """Optimal bases of queries ``flat`` (Q, n), ``chunk`` at a time (``lax.map``)."""
     ss, anchors = prepared
-    n = ss.A.shape[0] - 1
-    batch = x.shape[:-1]
-    flat = x.reshape((-1, n))
-    read = _virtual_weight if outside else weights
+    Q, n = flat.shape
 
     def solve(qs):
         st = solve_chunk(ss, anchors, qs)
-        return jax.vmap(lambda s, q: read(ss, s, q))(st, qs), st.converged, st.pivots
+        return _Found(st.basis, st.Binv, st.converged, st.pivots)
 
-    Q = flat.shape[0]
     if Q == 1:
         # A batch of one is squeezed away and compiled with other fusions (fused multiply-adds
         # round differently): a lone query is solved as two, so that it gets the bits it gets
         # in any batch.
-        mu, info = first(_solve_queries(prepared, twice(flat), chunk, outside))
-        return mu.reshape(batch + mu.shape[1:]), Info(info.converged.reshape(batch), info.pivots.reshape(batch))
-    if Q > chunk:
-        pad = (-Q) % chunk
-        padded = jnp.concatenate([flat, jnp.broadcast_to(flat[-1:], (pad, n))]) if pad else flat
-        mu, conv, piv = jax.lax.map(solve, padded.reshape((-1, chunk, n)))
-        mu, conv, piv = mu.reshape((-1,) + mu.shape[2:])[:Q], conv.reshape(-1)[:Q], piv.reshape(-1)[:Q]
+        return first(solve(twice(flat)))
+    if Q <= chunk:
+        return solve(flat)
+    pad = (-Q) % chunk
+    padded = jnp.concatenate([flat, jnp.broadcast_to(flat[-1:], (pad, n))]) if pad else flat
+    found = jax.lax.map(solve, padded.reshape((-1, chunk, n)))
+    return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:Q], found)
+
+
+@functools.cache
+def _searcher(chunk: int):
+    """:func:`_search_impl` for one chunk size, with a vmap rule of its own.
+
+    Why: ``jax.vmap`` over single queries (what a JAX user writes first) would otherwise batch
+    the solver's loops and branches lane by lane: every branch taken by every lane (a ``cond``
+    under vmap runs both sides) and every loop run until the batch's slowest lane is done,
+    5-10x slower than one batched call. The rule folds the vmapped axis into the query axis
+    instead, so a vmapped call is the batched algorithm, bit for bit (a query's bits do not
+    depend on its batch). A batch of rule bases (``prepared`` batched) is vmapped plainly.
+    The search has no gradient (its outputs are a basis and a held-fixed inverse), so its
+    inputs are cut from autodiff by the caller: ``custom_vmap`` has no reverse mode, and the
+    memberships' gradients come from the readout outside it.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def search(prepared, flat):
+        return _search_impl(prepared, flat, chunk)
+
+    @search.def_vmap
+    def rule(axis_size, in_batched, prepared, flat):
+        prepared_batched, flat_batched = in_batched
+        out_batched = _Found(True, True, True, True)
+        if not any(jax.tree.leaves(prepared_batched)):
+            B, Q, n = flat.shape  # only the queries are batched
+            found = search(prepared, flat.reshape(B * Q, n))
+            return jax.tree.map(lambda a: a.reshape((B, Q) + a.shape[1:]), found), out_batched
+        axes = (jax.tree.map(lambda b: 0 if b else None, prepared_batched), 0 if flat_batched else None)
+        return jax.vmap(lambda p, x: _search_impl(p, x, chunk), in_axes=axes)(prepared, flat), out_batched
+
+    return search
+
+
+def _solve_queries(prepared: Prepared, x, chunk, outside=False):
+    ss = prepared.ss
+    n = ss.A.shape[0] - 1
+    batch = x.shape[:-1]
+    flat = x.reshape((-1, n))
+    found = _searcher(chunk)(jax.lax.stop_gradient(prepared), jax.lax.stop_gradient(flat))
+    read = jax.vmap(lambda b, Bi, q: (_virtual_weight if outside else basis_memberships)(ss, b, Bi, q))
+    if flat.shape[0] == 1:
+        mu = first(read(*twice((found.basis, found.Binv, flat))))  # a lone lane run as two, as above
     else:
-        mu, conv, piv = solve(flat)
-    return mu.reshape(batch + mu.shape[1:]), Info(conv.reshape(batch), piv.reshape(batch))
+        mu = read(found.basis, found.Binv, flat)
+    return mu.reshape(batch + mu.shape[1:]), Info(found.converged.reshape(batch), found.pivots.reshape(batch))
 
 
-def _virtual_weight(ss, st, x):
+def _virtual_weight(ss, basis, Binv, x):
     K = ss.rep.shape[0]
     b = rhs(x)
-    xB = matvec(st.Binv, b)
-    xB = xB + matvec(st.Binv, b - matvec(ss.A[:, st.basis], xB))  # one refinement step, as in weights
-    return fsum(jnp.where(st.basis >= K, jnp.maximum(xB, 0.0), 0.0))
+    xB = matvec(Binv, b)
+    xB = xB + matvec(Binv, b - matvec(ss.A[:, basis], xB))  # one refinement step, as in weights
+    return fsum(jnp.where(basis >= K, jnp.maximum(xB, 0.0), 0.0))
 
 
 def outside_hull(sites, active, x, *, chunk: int = 1024):
