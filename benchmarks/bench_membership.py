@@ -5,7 +5,12 @@
 (b) warm: 50 site sets x 2,000 sequential queries along a smooth random trajectory each;
 (c) prepared: the site set of (a) made ready once (``delaunay.prepare``; scipy: its Delaunay
 build), then the queries of (a) (``delaunay.query``; scipy: find_simplex + barycentric
-coordinates on the prebuilt triangulation), timed apart.
+coordinates on the prebuilt triangulation), timed apart;
+(a') the queries of (a) as ``jax.vmap`` over one-query calls, against scipy's cold figure;
+(d) cube-wide: queries uniform over the unit cube under the default "large-simplex" rule,
+against scipy's Delaunay of the sites plus the large simplex's vertices (the paper's "very
+large triangle", renormalised: the same rule, so the error column is a check);
+(e) how the cold batch of (a) scales: n = 2 and n = 3 (the plant) at K = 32, and K = 64 at n = 6.
 SciPy path: Delaunay build per site set + find_simplex + barycentric coordinates in NumPy.
 Compile time is reported apart; times are medians of repeats. Appends the table to
 benchmarks/RESULTS.md unless --no-record.
@@ -22,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.delaunay import membership, membership_trajectory, prepare, query
-from rfvjax.testing import scipy_membership, scipy_query
+from rfvjax.testing import scipy_large_simplex_membership, scipy_membership, scipy_query
 
 try:  # run as a script or as a module
     from benchmarks._record import report, table
@@ -50,7 +55,28 @@ def _time(fn, repeats):
     return float(np.median(ts))
 
 
-def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0):
+def _compiled(fn, *args):
+    """``fn`` called once (compiling it) and the seconds that took."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    return time.perf_counter() - t0
+
+
+def _cold_row(name, rng, K, n, Q, repeats):
+    """(a)'s cold batch for another K and n, scipy in the same run."""
+    sites = rng.random((K, n))
+    xq = rng.dirichlet(np.ones(K) * 0.5, Q) @ sites
+    s_j, a_j, x_j = jnp.asarray(sites, jnp.float32), jnp.ones(K, bool), jnp.asarray(xq, jnp.float32)
+    cold = jax.jit(functools.partial(membership, out_of_hull="least-virtual"))
+    compile_s = _compiled(cold, s_j, a_j, x_j)
+    t = _time(lambda: cold(s_j, a_j, x_j), repeats)
+    t_sp = _time(lambda: scipy_membership(sites, xq), repeats)
+    err = float(np.nanmax(np.abs(np.asarray(cold(s_j, a_j, x_j)) - scipy_membership(sites, xq))))
+    return [name, f"{Q:,} queries", f"{Q / t:,.0f}", f"{Q / t_sp:,.0f}", f"{t_sp / t:.2f}x", f"{compile_s:.1f}",
+            f"max |err| {err:.1e}"]
+
+
+def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0, scales=((32, 2), (32, 3), (64, 6))):
     rng = np.random.default_rng(seed)
     sites = rng.random((K, n))
     xq = rng.dirichlet(np.ones(K) * 0.5, Q) @ sites
@@ -81,6 +107,21 @@ def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0):
     t_query_sp = _time(lambda: scipy_query(tri, xq), repeats)
     err_q = float(np.nanmax(np.abs(np.asarray(query(rb, x_j)) - scipy_query(tri, xq)[0])))
 
+    # (a') What a JAX user writes first: vmap over one-query calls.
+    per_query = jax.jit(jax.vmap(lambda q: membership(s_j, a_j, q, out_of_hull="least-virtual")))
+    vmap_compile = _compiled(per_query, x_j)
+    t_vmap = _time(lambda: per_query(x_j), repeats)
+    err_v = float(np.nanmax(np.abs(np.asarray(per_query(x_j)) - scipy_membership(sites, xq))))
+
+    # (d) Cube-wide queries under the default rule; scipy with the large simplex's vertices.
+    xu = rng.random((Q, n))
+    xu_j = jnp.asarray(xu, dtype)
+    wide = jax.jit(membership)
+    wide_compile = _compiled(wide, s_j, a_j, xu_j)
+    t_wide = _time(lambda: wide(s_j, a_j, xu_j), repeats)
+    t_wide_sp = _time(lambda: scipy_large_simplex_membership(sites, xu), repeats)
+    err_w = float(np.nanmax(np.abs(np.asarray(wide(s_j, a_j, xu_j)) - scipy_large_simplex_membership(sites, xu))))
+
     pop = rng.random((P, K, n))
     xs = smooth_trajectories(rng, pop, T)
     p_j, xs_j = jnp.asarray(pop, dtype), jnp.asarray(xs, dtype)
@@ -105,7 +146,12 @@ def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0):
          f"{t_prep_sp / t_prep:.2f}x", f"{prep_compile:.1f}", "times, not rates; compile covers (c)"],
         ["(c) prepared: queries", f"{Q:,} queries", f"{Q / t_query:,.0f}", f"{Q / t_query_sp:,.0f}",
          f"{t_query_sp / t_query:.2f}x", "", f"max |err| {err_q:.1e}"],
+        ["(a') cold, vmap over single queries", f"{Q:,} queries", f"{Q / t_vmap:,.0f}", f"{Q / t_cold_sp:,.0f}",
+         f"{t_cold_sp / t_vmap:.2f}x", f"{vmap_compile:.1f}", f"max |err| {err_v:.1e}; scipy as in (a)"],
+        ["(d) cube-wide, large-simplex rule", f"{Q:,} queries", f"{Q / t_wide:,.0f}", f"{Q / t_wide_sp:,.0f}",
+         f"{t_wide_sp / t_wide:.2f}x", f"{wide_compile:.1f}", f"max |diff| {err_w:.1e}"],
     ]
+    rows += [_cold_row(f"(e) cold, K={k} n={d}", rng, k, d, Q, repeats) for k, d in scales]
     header = ["case", "size", "rfvjax memberships/s", "scipy memberships/s", "speed-up", "compile s", "note"]
     return header, rows, dict(K=K, n=n, dtype="float32", repeats=repeats)
 
