@@ -1,6 +1,8 @@
 """Evolution engine: operator invariants, GA on known problems, determinism, runs, checkpoints."""
 
+import json
 import logging
+import time
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +13,7 @@ from hypothesis import given, settings, strategies as st
 from conftest import assert_same_bits
 from rfvjax import ControllerSpec, delaunay, ordered
 from rfvjax.controller import Controller
+from rfvjax.experiments.common import elapsed
 from rfvjax.evolution import GAConfig, MutationSchedule, checkpoint, default_params, evolve, init, operators as ops
 
 SPEC = ControllerSpec(n_inputs=2, n_outputs=1, n_internal=0, capacity=10)
@@ -211,7 +214,25 @@ def test_checkpoint_resume_is_bit_identical(tmp_path):
     full, hf = evolve(3, fitness1, CFG1, generations=8, chunk=2, runs=2, progress=False)
     evolve(3, fitness1, CFG1, generations=4, chunk=2, runs=2, progress=False, checkpoint=path)  # "killed" at 4
     assert path.exists() and not list(tmp_path.glob("*.tmp"))
+    first_session = checkpoint.read_meta(path)["elapsed_s"]
+    time.sleep(0.2)  # the resumed session's own time, on any clock resolution
+    t0 = time.perf_counter()
     res, hr = evolve(3, fitness1, CFG1, generations=8, chunk=2, runs=2, progress=False, checkpoint=path, resume=True)
+    # The elapsed time adds up over sessions: the first one's plus at most the second one's.
+    total = checkpoint.read_meta(path)["elapsed_s"]
+    assert 0 < first_session < total <= first_session + time.perf_counter() - t0
+    assert elapsed(path, 123.0) == total and elapsed(tmp_path / "absent.npz", 123.0) == 123.0
+    # A file from before elapsed times were recorded: the sum stays unknown through a resume,
+    # and the experiments fall back on the time they measured.
+    with np.load(path) as z:
+        arrays = dict(z)
+    header = json.loads(arrays["header"].tobytes())
+    del header["meta"]["elapsed_s"]
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
+    legacy = tmp_path / "legacy.npz"
+    np.savez(legacy, **arrays)
+    evolve(3, fitness1, CFG1, generations=10, chunk=2, runs=2, progress=False, checkpoint=legacy, resume=True)
+    assert checkpoint.read_meta(legacy)["elapsed_s"] is None and elapsed(legacy, 123.0) == 123.0
     for x, y in zip(jax.tree.leaves(full), jax.tree.leaves(res)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     for k in hf:

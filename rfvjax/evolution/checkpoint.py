@@ -20,7 +20,7 @@ import numpy as np
 
 from rfvjax.jsonio import DataFileError
 
-__all__ = ["CheckpointError", "save", "load"]
+__all__ = ["CheckpointError", "save", "load", "read_meta"]
 
 FORMAT = "rfvjax-ga-checkpoint"
 VERSION = 1
@@ -68,16 +68,8 @@ def save(path, carry, generation: int, history: dict | None = None, meta: dict |
         raise
 
 
-def load(path, template, expect: dict | None = None, missing: dict | None = None):
-    """Reads a checkpoint written for a carry shaped like ``template``.
-
-    ``expect``: settings the file's ``meta`` must hold with the same values (a missing one
-    counts as different, unless ``missing`` gives the value it stands for: settings added
-    after a file was written), checked before the arrays so that the message names them.
-
-    Returns (carry, generation, history, meta).
-    """
-    path = Path(path)
+def _read(path: Path):
+    """A checkpoint's arrays and its validated header (format and version)."""
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
@@ -96,6 +88,30 @@ def load(path, template, expect: dict | None = None, missing: dict | None = None
     if header.get("version") != VERSION:
         raise CheckpointError(f"{path}: checkpoint version {header.get('version')!r}, this rfvjax reads version "
                               f"{VERSION} only")
+    return data, header
+
+
+def read_meta(path) -> dict:
+    """The settings a checkpoint was written with (its ``meta``), validated like :func:`load`
+    but without a template: for reading back what a run recorded (its elapsed time, say)."""
+    path = Path(path)
+    meta = _read(path)[1].get("meta", {})
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{path}: corrupt header (meta is not a mapping)")
+    return meta
+
+
+def load(path, template, expect: dict | None = None, missing: dict | None = None):
+    """Reads a checkpoint written for a carry shaped like ``template``.
+
+    ``expect``: settings the file's ``meta`` must hold with the same values (a missing one
+    counts as different, unless ``missing`` gives the value it stands for: settings added
+    after a file was written), checked before the arrays so that the message names them.
+
+    Returns (carry, generation, history, meta).
+    """
+    path = Path(path)
+    data, header = _read(path)
     meta = header.get("meta", {})
     if isinstance(meta, dict):
         meta = {**(missing or {}), **meta}

@@ -4,6 +4,7 @@ progress between chunks and atomic checkpoints at chunk boundaries (bit-identica
 from __future__ import annotations
 
 import functools
+import time
 from pathlib import Path
 from collections.abc import Callable
 
@@ -181,7 +182,9 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
       chunk: generations per compiled ``lax.scan`` call; progress and checkpoints between chunks.
       apriori: frozen a-priori rules seeded into every individual.
       checkpoint: file written atomically after every chunk; with ``resume`` an existing one is
-        continued, bit-identically to an uninterrupted run with the same arguments.
+        continued, bit-identically to an uninterrupted run with the same arguments. Its meta's
+        ``elapsed_s`` (:func:`rfvjax.evolution.checkpoint.read_meta`) is the time spent in
+        evolve over all sessions of the run (None if an older rfvjax wrote part of it).
       shard: shard the runs axis over the devices when there are several.
       finetune: Lamarckian gradient fine-tuning of the best consequents, optionally sites (see
         :mod:`rfvjax.evolution.finetune`) every ``finetune.every`` generations and after the
@@ -211,6 +214,7 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         raise ValueError("runs must be >= 1")
     if keyed and finetune is not None:
         raise ValueError("finetune needs a fixed fitness; a keyed (noisy) fitness_fn changes every generation")
+    session_start = time.perf_counter()
     params = default_params() if params is None else params
     key = _key(key)
     k_init, k_run = jax.random.split(key)
@@ -233,10 +237,15 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
                   "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta, "keyed": keyed}
         # Checkpoints written before the out-of-hull option existed used the one rule there was,
         # and those written before task settings or schedules existed had none.
-        carry, done, history, _ = ckpt.load(checkpoint, carry, expect=expect,
-                                            missing={"out_of_hull": delaunay.LEGACY_OUT_OF_HULL, "task": None,
-                                                     "schedule": None, "keyed": False})
+        carry, done, history, saved = ckpt.load(checkpoint, carry, expect=expect,
+                                                missing={"out_of_hull": delaunay.LEGACY_OUT_OF_HULL, "task": None,
+                                                         "schedule": None, "keyed": False, "elapsed_s": None})
+        meta["elapsed_s"] = saved["elapsed_s"]
         history = {k: list(np.moveaxis(v, -1, 0)) for k, v in history.items()}
+    # Seconds spent in evolve over every session of this run, so that a resumed run can report
+    # its whole cost (None when a session before this one did not record it: older files).
+    meta.setdefault("elapsed_s", 0.0)
+    elapsed_before = meta["elapsed_s"]
     devices = _devices(runs, shard)
     carry = shard_runs(carry, devices)
     bar = None
@@ -281,6 +290,8 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         done += n
         if checkpoint is not None:
             hist = {k: np.moveaxis(np.stack(v), 0, -1) for k, v in history.items()}
+            if elapsed_before is not None:
+                meta["elapsed_s"] = elapsed_before + time.perf_counter() - session_start
             ckpt.save(checkpoint, carry, done, hist, meta)
         if bar is not None:
             best = np.asarray(carry[0].best_fitness)

@@ -12,8 +12,8 @@ import numpy as np
 from rfvjax.jsonio import atomic_write  # temporary file, fsync, rename
 from rfvjax.xla import compile_clock
 
-__all__ = ["atomic_write", "compile_clock", "ga_settings", "machine", "markdown_table", "savefig", "stats",
-           "versions"]
+__all__ = ["atomic_write", "compile_clock", "elapsed", "ga_settings", "machine", "markdown_table", "savefig",
+           "stats", "versions"]
 
 
 def savefig(fig, path: Path) -> None:
@@ -24,6 +24,16 @@ def savefig(fig, path: Path) -> None:
     fig.savefig(tmp, dpi=120, bbox_inches="tight")
     plt.close(fig)
     os.replace(tmp, path)
+
+
+def elapsed(checkpoint: Path, measured: float) -> float:
+    """A GA run's wall seconds over all its sessions, as its checkpoint recorded them; the
+    ``measured`` seconds of this session where the file does not say (written by an older
+    rfvjax): a resumed run reports its whole cost, not the last session's."""
+    from rfvjax.evolution.checkpoint import read_meta
+
+    total = read_meta(checkpoint).get("elapsed_s") if Path(checkpoint).exists() else None
+    return measured if total is None else float(total)
 
 
 def stats(x, *, maximize: bool) -> dict:

@@ -35,8 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from rfvjax import xla
-from rfvjax.experiments.common import (atomic_write, compare, compile_clock, ga_settings, machine, markdown_table,
-                                       savefig, stats, versions)
+from rfvjax.experiments.common import (atomic_write, compare, compile_clock, elapsed, ga_settings, machine,
+                                       markdown_table, savefig, stats, versions)
 
 __all__ = ["run", "table2", "comparison_line", "PAPER_TABLE2", "CONDITIONS", "ARENAS", "lamp_flag", "semantics", "FULL",
            "REDUCED"]
@@ -365,7 +365,7 @@ def _protocol(out, fitness, config, conditions, apriori, *, seed, runs, generati
                              runs=runs, chunk=chunk, apriori=apriori if cond == "apriori" else None,
                              checkpoint=out / f"checkpoint_{cond}.npz", resume=resume, progress=progress,
                              task=task, keyed=keyed)
-        walls[cond] = time.perf_counter() - t0
+        walls[cond] = elapsed(out / f"checkpoint_{cond}.npz", time.perf_counter() - t0)
         fit = np.asarray(state.best_fitness, np.float64)
         res[cond] = {"fitness": stats(fit, maximize=True), "fitness_per_run": fit.tolist(),
                      "fitness_generation0": stats(np.asarray(hist["best"])[:, 0], maximize=True),

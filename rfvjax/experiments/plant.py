@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rfvjax.experiments.common import (atomic_write, compile_clock, ga_settings, machine, markdown_table, savefig,
-                                       stats, versions)
+from rfvjax.experiments.common import (atomic_write, compile_clock, elapsed, ga_settings, machine, markdown_table,
+                                       savefig, stats, versions)
 
 __all__ = ["run", "table1", "HELD_OUT", "NAMES"]
 
@@ -160,7 +160,7 @@ def _protocol(out, fitness, config, *, seed, runs, generations, chunk, finetune,
     state, hist = evolve(seed, fitness, config, params, generations=generations, runs=runs, chunk=chunk,
                          checkpoint=out / "checkpoint.npz", resume=resume, progress=progress, finetune=finetune,
                          task=task, schedule=schedule)
-    return state, hist, time.perf_counter() - t0, compile_s()
+    return state, hist, elapsed(out / "checkpoint.npz", time.perf_counter() - t0), compile_s()
 
 
 def _analyse(spec, state, hist, train_references):
