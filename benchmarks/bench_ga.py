@@ -4,6 +4,12 @@ The whole generation (selection, Voronoi crossover, mutation, add/delete with th
 initialisation, elitism) runs inside ``lax.scan``; the fitness is a cheap reduction so the
 number measures the engine's own overhead. Compile time apart; median of repeats. Appends to
 benchmarks/RESULTS.md unless --no-record.
+
+The baseline in the same run: evosax's SimpleGA (an optional benchmark dependency,
+``pip install -e '.[bench]'``) on a flat genome of the same size (32 rules x 27 numbers = 864),
+population 50, the same trivial fitness, ask / evaluate / tell inside ``lax.scan``. It is a much
+simpler GA (Gaussian mutation of truncation-selected elites, fixed length): the row says what
+a generation of a minimal JAX GA costs on this machine, not what rfvjax's operators should.
 """
 
 from __future__ import annotations
@@ -51,18 +57,59 @@ def run(pop_size=50, capacity=32, generations=200, repeats=5, runs=None):
     return generations * (runs or 1) / t, compile_s
 
 
+def run_evosax(pop_size=50, dims=864, generations=200, repeats=5):
+    """evosax SimpleGA generations/s and compile seconds, or None when evosax is missing."""
+    try:
+        from evosax.algorithms import SimpleGA
+    except ImportError:
+        return None
+    es = SimpleGA(population_size=pop_size, solution=jnp.zeros(dims))
+    params = es.default_params
+    pop0 = jax.random.normal(jax.random.key(0), (pop_size, dims))
+    state = es.init(jax.random.key(1), pop0, jnp.sum(pop0 ** 2, 1), params)
+
+    def generation(carry, _):
+        state, key = carry
+        key, k_ask, k_tell = jax.random.split(key, 3)
+        pop, state = es.ask(k_ask, state, params)
+        state, _ = es.tell(k_tell, pop, jnp.sum(pop ** 2, 1), state, params)
+        return (state, key), None
+
+    f = jax.jit(lambda c: jax.lax.scan(generation, c, None, generations)[0])
+    carry = (state, jax.random.key(2))
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(carry))
+    compile_s = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(carry))
+        ts.append(time.perf_counter() - t0)
+    return generations / float(np.median(ts)), compile_s
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--generations", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-record", action="store_true")
     a = ap.parse_args(argv)
+    evo = run_evosax(generations=a.generations, repeats=a.repeats)
     rows = []
     for runs in (None, 10):
         gps, comp = run(generations=a.generations, repeats=a.repeats, runs=runs)
         rows.append([f"{'1 run' if runs is None else f'{runs} runs batched'}", "50", "32 x 6-D", f"{gps:,.0f}",
-                     f"{1e3 / gps:.2f}", f"{comp:.1f}"])
-    header = ["case", "population", "capacity x dim", "generations/s (all runs)", "ms/generation", "compile s"]
+                     f"{1e3 / gps:.2f}", f"{comp:.1f}", "" if evo is None else f"{gps / evo[0]:.2f}x"])
+    if evo is None:
+        rows.append(["evosax SimpleGA (baseline)", "50", "864 numbers", "not installed: pip install -e '.[bench]'",
+                     "", "", ""])
+    else:
+        from importlib.metadata import version
+
+        rows.append([f"evosax {version('evosax')} SimpleGA (baseline)", "50", "864 numbers", f"{evo[0]:,.0f}",
+                     f"{1e3 / evo[0]:.2f}", f"{evo[1]:.1f}", "1.00x"])
+    header = ["case", "population", "capacity x dim", "generations/s (all runs)", "ms/generation", "compile s",
+              "vs evosax"]
     report("GA engine throughput (`benchmarks/bench_ga.py`)", table(header, rows),
            {"fitness": "trivial", "generations per call": a.generations, "repeats": a.repeats}, save=not a.no_record)
 

@@ -6,6 +6,7 @@ import logging
 from pathlib import Path
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -442,7 +443,7 @@ def _control_flow(jaxpr) -> dict:
     for eqn in jaxpr.eqns:
         if eqn.primitive.name in count:
             count[eqn.primitive.name] += 1
-        for sub in jax.core.jaxprs_in_params(eqn.params):
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
             for k, v in _control_flow(sub).items():
                 count[k] += v
     return count
