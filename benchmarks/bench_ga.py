@@ -44,17 +44,21 @@ def run(pop_size=50, capacity=32, generations=200, repeats=5, runs=None):
         st = jax.vmap(lambda k: init(k, config, params))(jax.random.split(jax.random.key(0), runs))
         bp = jax.tree.map(lambda a: jnp.broadcast_to(a, (runs,) + a.shape), params)
         carry = (st, bp, jax.random.split(jax.random.key(1), runs))
-    f = make_chunk(trivial_fitness, config, generations, runs is not None)
+    t, compile_s = _timed(make_chunk(trivial_fitness, config, generations, runs is not None), carry, repeats)
+    return generations * (runs or 1) / t, compile_s
+
+
+def _timed(f, carry, repeats):
+    """(median seconds of ``f(carry)`` over repeats, seconds of the first, compiling, call)."""
     t0 = time.perf_counter()
-    carry2, _ = jax.block_until_ready(f(carry))
+    jax.block_until_ready(f(carry))
     compile_s = time.perf_counter() - t0
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(f(carry))
         ts.append(time.perf_counter() - t0)
-    t = float(np.median(ts))
-    return generations * (runs or 1) / t, compile_s
+    return float(np.median(ts)), compile_s
 
 
 def run_evosax(pop_size=50, dims=864, generations=200, repeats=5):
@@ -76,16 +80,8 @@ def run_evosax(pop_size=50, dims=864, generations=200, repeats=5):
         return (state, key), None
 
     f = jax.jit(lambda c: jax.lax.scan(generation, c, None, generations)[0])
-    carry = (state, jax.random.key(2))
-    t0 = time.perf_counter()
-    jax.block_until_ready(f(carry))
-    compile_s = time.perf_counter() - t0
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(carry))
-        ts.append(time.perf_counter() - t0)
-    return generations / float(np.median(ts)), compile_s
+    t, compile_s = _timed(f, (state, jax.random.key(2)), repeats)
+    return generations / t, compile_s
 
 
 def main(argv=None):
