@@ -10,11 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.delaunay.anchors import Anchors, build_anchors, solve_chunk
-from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, SiteSet, build, check_out_of_hull, rhs
-from rfvjax.delaunay.readout import basis_memberships
+from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, SiteSet, build, check_out_of_hull
+from rfvjax.delaunay.readout import basis_memberships, refined_xB
 from rfvjax.delaunay.simplex import solve_primal
 from rfvjax.delaunay.tracking import track
-from rfvjax.ordered import first, fsum, matvec, twice
+from rfvjax.ordered import first, fsum, twice
 
 __all__ = ["Prepared", "membership", "membership_info", "membership_trajectory", "outside_hull", "prepare", "query",
            "query_info"]
@@ -132,10 +132,7 @@ def _solve_queries(prepared: Prepared, x, chunk, outside=False):
 
 def _virtual_weight(ss, basis, Binv, x):
     K = ss.rep.shape[0]
-    b = rhs(x)
-    xB = matvec(Binv, b)
-    xB = xB + matvec(Binv, b - matvec(ss.A[:, basis], xB))  # one refinement step, as in weights
-    return fsum(jnp.where(basis >= K, jnp.maximum(xB, 0.0), 0.0))
+    return fsum(jnp.where(basis >= K, jnp.maximum(refined_xB(ss, basis, Binv, x), 0.0), 0.0))
 
 
 def outside_hull(sites, active, x, *, chunk: int = 1024):

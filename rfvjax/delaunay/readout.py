@@ -9,7 +9,7 @@ import jax.numpy as jnp
 from rfvjax.delaunay.lp import LPState, SiteSet, rhs
 from rfvjax.ordered import fsum, matvec
 
-__all__ = ["weights", "basis_memberships", "basic_weights", "grouped"]
+__all__ = ["weights", "basis_memberships", "basic_weights", "grouped", "refined_xB"]
 
 def weights(ss: SiteSet, st: LPState, x: jax.Array) -> jax.Array:
     """Memberships (K,) of query x from its optimal basis: real weights, renormalised, duplicates
@@ -17,14 +17,19 @@ def weights(ss: SiteSet, st: LPState, x: jax.Array) -> jax.Array:
     return basis_memberships(ss, st.basis, st.Binv, x)
 
 
-def basis_memberships(ss: SiteSet, basis, Binv, x):
-    K = ss.rep.shape[0]
+def refined_xB(ss: SiteSet, basis, Binv, x):
+    """The basic weights (n+1,) of query x, ``Binv @ b`` with one step of iterative refinement:
+    cheap, and it removes the drift of an updated inverse. Differentiable in x and the sites
+    (``Binv`` is held fixed)."""
     b = rhs(x)
     Binv = jax.lax.stop_gradient(Binv)
-    # One step of iterative refinement: cheap, and it removes the drift of the updated inverse.
     xB = matvec(Binv, b)
-    xB = xB + matvec(Binv, b - matvec(ss.A[:, basis], xB))
-    w = jnp.where(basis < K, jnp.maximum(xB, 0.0), 0.0)
+    return xB + matvec(Binv, b - matvec(ss.A[:, basis], xB))
+
+
+def basis_memberships(ss: SiteSet, basis, Binv, x):
+    K = ss.rep.shape[0]
+    w = jnp.where(basis < K, jnp.maximum(refined_xB(ss, basis, Binv, x), 0.0), 0.0)
     # One-hot sums rather than a scatter: scatters are slow under vmap on XLA:CPU.
     mu = fsum(jnp.where(basis[None, :] == jnp.arange(K)[:, None], w[None, :], 0.0), 1)
     mu = mu / jnp.maximum(fsum(mu), jnp.finfo(w.dtype).tiny)
@@ -39,11 +44,7 @@ def basic_weights(ss: SiteSet, st: LPState, x: jax.Array) -> jax.Array:
     instead of K, the cheap path of closed-loop rollouts.
     """
     K = ss.rep.shape[0]
-    b = rhs(x)
-    Binv = jax.lax.stop_gradient(st.Binv)
-    xB = matvec(Binv, b)
-    xB = xB + matvec(Binv, b - matvec(ss.A[:, st.basis], xB))  # one refinement step, as in weights
-    w = jnp.where(st.basis < K, jnp.maximum(xB, 0.0), 0.0)
+    w = jnp.where(st.basis < K, jnp.maximum(refined_xB(ss, st.basis, st.Binv, x), 0.0), 0.0)
     return w / jnp.maximum(fsum(w), jnp.finfo(w.dtype).tiny)
 
 

@@ -68,11 +68,12 @@ def save(path, carry, generation: int, history: dict | None = None, meta: dict |
         raise
 
 
-def _read(path: Path):
-    """A checkpoint's arrays and its validated header (format and version)."""
+def _read(path: Path, arrays: bool = True):
+    """A checkpoint's arrays (the header alone unless ``arrays``) and its validated header
+    (format and version)."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
+            data = {k: z[k] for k in z.files if arrays or k == "header"}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise CheckpointError(f"{path}: not a readable checkpoint: truncated, or not an .npz file "
                               f"({type(e).__name__}: {e})") from None
@@ -95,7 +96,7 @@ def read_meta(path) -> dict:
     """The settings a checkpoint was written with (its ``meta``), validated like :func:`load`
     but without a template: for reading back what a run recorded (its elapsed time, say)."""
     path = Path(path)
-    meta = _read(path)[1].get("meta", {})
+    meta = _read(path, arrays=False)[1].get("meta", {})
     if not isinstance(meta, dict):
         raise CheckpointError(f"{path}: corrupt header (meta is not a mapping)")
     return meta

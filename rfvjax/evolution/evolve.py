@@ -227,7 +227,7 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
     else:
         states = jax.vmap(lambda k: init(k, config, params, apriori))(jax.random.split(k_init, runs))
         carry = (states, per_run(params), jax.random.split(k_run, runs))
-    done, history = 0, {}
+    done, history, elapsed_before = 0, {}, 0.0
     ft_meta = None if finetune is None else finetune.meta()
     sched_meta = None if schedule is None else schedule.meta()
     meta = {"generations": generations, "runs": runs, "chunk": chunk, "pop_size": config.pop_size, "finetune": ft_meta,
@@ -240,12 +240,11 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         carry, done, history, saved = ckpt.load(checkpoint, carry, expect=expect,
                                                 missing={"out_of_hull": delaunay.LEGACY_OUT_OF_HULL, "task": None,
                                                          "schedule": None, "keyed": False, "elapsed_s": None})
-        meta["elapsed_s"] = saved["elapsed_s"]
+        elapsed_before = saved["elapsed_s"]
         history = {k: list(np.moveaxis(v, -1, 0)) for k, v in history.items()}
     # Seconds spent in evolve over every session of this run, so that a resumed run can report
     # its whole cost (None when a session before this one did not record it: older files).
-    meta.setdefault("elapsed_s", 0.0)
-    elapsed_before = meta["elapsed_s"]
+    meta["elapsed_s"] = elapsed_before
     devices = _devices(runs, shard)
     carry = shard_runs(carry, devices)
     bar = None
