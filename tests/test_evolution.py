@@ -107,6 +107,43 @@ def test_mutation_add_delete_invariants(seed, n, frozen):
                                    atol=1e-4)
 
 
+_order = jax.jit(ops._stable_order, static_argnums=1)
+
+
+@settings(max_examples=30, deadline=None)
+@given(levels=st.lists(st.sampled_from([-1.0, 0.0, 0.25, 0.5, 2.0]), min_size=64, max_size=64),
+       K=st.sampled_from([1, 32, 64]))
+def test_stable_order_is_a_stable_argsort(levels, K):
+    # The crossover packs rules by these ranks instead of a sort: the same permutation, ties
+    # (few levels, so many) in index order.
+    v = np.asarray(levels, np.float32)
+    np.testing.assert_array_equal(np.asarray(_order(jnp.asarray(v), K)), np.argsort(v, kind="stable")[:K])
+
+
+@pytest.mark.slow
+def test_add_some_gives_each_kid_the_bits_of_a_full_batch_add():
+    # _add_some solves only the kids that want an addition, in two halves: the numbers must be
+    # those of one add_site per wanted kid in a batch of all of them (the code before the split).
+    from rfvjax.evolution import ga
+
+    spec = ControllerSpec(n_inputs=2, n_outputs=1, n_internal=1, capacity=12)
+    P, M = 24, 6
+    kids = jax.vmap(lambda k, r: ops.random_controller(k, spec, PARAMS.ops, r))(
+        jax.random.split(jax.random.key(0), P), jnp.arange(P) % 6 + 4)
+    for want in ([3, 5, 11], [0, 1, 2, 3, 4, 20], []):
+        w = jnp.zeros(P, bool).at[jnp.asarray(want, int)].set(True)
+        got = jax.jit(lambda k, c, w: ga._add_some(k, c, w, spec))(jax.random.key(1), kids, w)
+        idx = np.argsort(~np.asarray(w), kind="stable")[:M]
+        keys = jax.random.split(jax.random.key(1), P)[idx]
+        full = jax.jit(jax.vmap(lambda k, c: ops.add_site(k, c, spec)))(keys, jax.tree.map(lambda a: a[idx], kids))
+        expect = jax.tree.map(lambda k, f: np.asarray(k).copy(), kids, full)
+        for leaf, f in zip(jax.tree.leaves(expect), jax.tree.leaves(full)):
+            for j, i in enumerate(idx):
+                if w[i]:
+                    leaf[i] = np.asarray(f)[j]
+        assert_same_bits(got, expect)
+
+
 def test_masks_never_leak():
     ind = _individual(3, 6, 2)
     junk = ind._replace(sites=jnp.where(ind.active[:, None], ind.sites, 0.123),

@@ -43,13 +43,13 @@ def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200, enabled=True)
             q = jnp.where(level_any[lvl], jnp.argmin(jnp.where(neg, st.D[lvl], jnp.inf)), q)
         return jnp.where(bland, jnp.argmax(neg), q), jnp.any(neg)
 
+    # The entering column is carried: the test that decides whether to go on already found it.
     def cond(c):
-        st, _, _, go = c
+        st, _, _, _, go = c
         return go & (st.pivots < max_pivots)
 
     def body(c):
-        st, degen, bland, _ = c
-        q, _ = entering(st, bland)
+        st, degen, bland, q, _ = c
         col = matvec(st.Binv, ss.A[:, q])
         pos = col > piv_tol
         ratio = jnp.where(pos, jnp.maximum(st.xB, 0.0) / jnp.where(pos, col, 1.0), jnp.inf)
@@ -61,11 +61,11 @@ def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200, enabled=True)
         st = pivot(ss, st, r, q, col, b)
         degen = jnp.where(rmin <= feas_tol, degen + 1, 0)
         bland = bland | (degen >= 2)
-        return st, degen, bland, entering(st, bland)[1]
+        return (st, degen, bland) + entering(st, bland)
 
-    go0 = entering(st0, jnp.zeros((), bool))[1] & enabled
-    init = (st0, jnp.zeros((), jnp.int32), jnp.zeros((), bool), go0)
-    st, _, _, go = jax.lax.while_loop(cond, body, init)
+    q0, go0 = entering(st0, jnp.zeros((), bool))
+    init = (st0, jnp.zeros((), jnp.int32), jnp.zeros((), bool), q0, go0 & enabled)
+    st, _, _, _, go = jax.lax.while_loop(cond, body, init)
     return st._replace(converged=~go)
 
 

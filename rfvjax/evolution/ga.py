@@ -171,8 +171,29 @@ def _add_some(key, kids, want, spec):
     M = max(1, n // 4)
     idx = jnp.argsort(~want)[:M]  # kids that want an addition first (stable: in order)
     sub = jax.tree.map(lambda a: a[idx], kids)
-    added = jax.vmap(lambda k, c: ops.add_site(k, c, spec))(jax.random.split(key, n)[idx], sub)
-    sub = _select(want[idx], added, sub)
+    keys, wanted = jax.random.split(key, n)[idx], want[idx]
+
+    def add(keys, sub, wanted):
+        # Kids that want no addition skip the solve (their result is discarded below): the
+        # batch's simplex loop then runs only as long as the wanted lanes need.
+        return jax.vmap(lambda k, c, w: ops.add_site(k, c, spec, w))(keys, sub, wanted)
+
+    # The second half of the batch is solved only when some kid there wants an addition (at the
+    # paper's rate, ~3 generations in 4 need none there). Each lane's result is the same bits in
+    # any batch of two or more (rfvjax.ordered), so the split changes no number; a half of one
+    # lane would be squeezed away and compiled to other bits, hence M >= 4. Under a vmap over
+    # runs the cond becomes a select and both halves run, as without the split.
+    if M < 4:
+        added = add(keys, sub, wanted)
+    else:
+        H = (M + 1) // 2
+        part = lambda tree, s: jax.tree.map(lambda a: a[s], tree)  # noqa: E731
+        head, tail = slice(None, H), slice(H, None)
+        added = jax.tree.map(lambda a, b: jnp.concatenate([a, b]),
+                             add(keys[head], part(sub, head), wanted[head]),
+                             jax.lax.cond(jnp.any(wanted[tail]), add, lambda k, c, w: c,
+                                          keys[tail], part(sub, tail), wanted[tail]))
+    sub = _select(wanted, added, sub)
     return jax.tree.map(lambda a, b: a.at[idx].set(b), kids, sub)
 
 

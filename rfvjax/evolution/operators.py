@@ -63,8 +63,21 @@ def _compact(key, sites, coeffs, active, frozen, K):
     """
     prio = jnp.where(frozen & active, -1.0, jax.random.uniform(key, active.shape))
     prio = jnp.where(active, prio, 2.0)
-    order = jnp.argsort(prio)[:K]
+    order = _stable_order(prio, K)
     return Controller(sites[order], coeffs[order], active[order], (frozen & active)[order])
+
+
+def _stable_order(v, K):
+    """``jnp.argsort(v)[:K]`` (stable) for a short vector v, from ranks instead of a sort.
+
+    Why: under vmap XLA:CPU sorts each row through a comparator callback, ~10 us per row of 64,
+    the largest cost of a crossover. Ranks from all pairwise comparisons are elementwise and
+    vectorise (~2.4 us per row), and give the same permutation, ties broken by index.
+    """
+    i = jnp.arange(v.shape[0])
+    before = (v[None, :] < v[:, None]) | ((v[None, :] == v[:, None]) & (i[None, :] < i[:, None]))
+    rank = jnp.sum(before, axis=1)  # integer counts: exact in any order
+    return jnp.argmax(rank[None, :] == jnp.arange(K)[:, None], axis=1)
 
 
 def voronoi_crossover(key, p1: Controller, p2: Controller, spec: ControllerSpec):
@@ -114,14 +127,17 @@ def mutate(key, ind: Controller, params: OperatorParams, spec: ControllerSpec) -
     return ind._replace(sites=sites, coeffs=coeffs)
 
 
-def local_linear_model(ind: Controller, z: jax.Array, out_of_hull: str = delaunay.DEFAULT_OUT_OF_HULL) -> jax.Array:
+def local_linear_model(ind: Controller, z: jax.Array, out_of_hull: str = delaunay.DEFAULT_OUT_OF_HULL,
+                       enabled=True) -> jax.Array:
     """Coefficients (m+r, n+1) of the controller's tangent linear model at normalised input z.
 
     Memberships are piecewise linear, so O(I) is piecewise quadratic; its tangent at z,
-    ``O(z) + J (I - z)``, is written as ``a0 + a . I``.
+    ``O(z) + J (I - z)``, is written as ``a0 + a . I``. ``enabled=False`` (a traced bool is
+    fine) skips the simplex solve and returns a finite model of no meaning, for lanes of a
+    vmapped batch whose result is thrown away.
     """
     ss = delaunay.build(ind.sites, ind.active, out_of_hull)
-    st = jax.lax.stop_gradient(delaunay.solve_primal(ss, z))
+    st = jax.lax.stop_gradient(delaunay.solve_primal(ss, z, enabled=enabled))
 
     def out(I):
         mu = delaunay.weights(ss, st, I)
@@ -131,16 +147,18 @@ def local_linear_model(ind: Controller, z: jax.Array, out_of_hull: str = delauna
     return jnp.concatenate([(O - matvec(J, z))[:, None], J], axis=1)
 
 
-def add_site(key, ind: Controller, spec: ControllerSpec) -> Controller:
+def add_site(key, ind: Controller, spec: ControllerSpec, enabled=True) -> Controller:
     """Adds a rule at a uniform point of the unit cube (if below capacity).
 
     Its consequent is the current model's tangent linear model at that point, so the output at
     the point of insertion is unchanged (and the model stays continuous, as it always is).
+    ``enabled=False`` (traced is fine) skips the solve: under vmap, a lane whose result the
+    caller discards then costs the batch no pivots.
     """
     z = jax.random.uniform(key, (spec.n_rule_inputs,), ind.sites.dtype)
     room = ~jnp.all(ind.active)
     slot = jnp.argmin(ind.active)  # first inactive slot
-    coeff = local_linear_model(ind, z, spec.out_of_hull)
+    coeff = local_linear_model(ind, z, spec.out_of_hull, enabled)
     hit = (jnp.arange(spec.capacity) == slot) & room
     return ind._replace(
         sites=jnp.where(hit[:, None], z, ind.sites),
