@@ -129,7 +129,8 @@ def _khepera(args) -> int:
                     generations=args.generations or protocol["generations"], seed=args.seed, pop_size=args.pop_size,
                     chunk=args.chunk, apriori=args.apriori, conditions=args.conditions, steps=args.steps,
                     eval_steps=args.eval_steps, resume=args.resume, progress=not args.no_progress, arena=args.arena,
-                    out_of_hull=args.out_of_hull, sensor_noise=args.sensor_noise, noise=args.noise)
+                    out_of_hull=args.out_of_hull, sensor_noise=args.sensor_noise, noise=args.noise,
+                    noise_check=args.noise_check)
     except BAD_FILE_ERRORS as e:
         return _fail("khepera", e)
     return 0
@@ -462,6 +463,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --sensor-noise: 'frozen', one realisation for the whole run, or 'redrawn', new "
                          "noise every generation (each run's best then picked again under fresh draws) "
                          f"(default: {kh_run['noise']})")
+    kh.add_argument("--noise-check", type=_unit_fraction("--noise-check"), default=kh_run["noise_check"],
+                    metavar="STD",
+                    help="without --sensor-noise: also score each run's best under sensor noise of this std, "
+                         f"{khepera.FRESH_DRAWS} fresh draws (default {kh_run['noise_check']:g}; 0: skip)")
     ru = sub.add_parser("rules", help="print a rule base as if-then text; with --trajectory, how much each rule fires",
                         description="Prints the rules of a rule file (or of the best controllers of an `rfvjax "
                                     "khepera` results folder) as if-then text with the input and output names. "

@@ -32,7 +32,7 @@ def test_defaults_come_from_the_experiments():
     ft = FinetuneConfig()
     assert (pl.ft_every, pl.ft_steps, pl.ft_top, pl.ft_lr) == (ft.every, ft.steps, ft.top, ft.learning_rate)
     kh, want = ap.parse_args(["khepera"]), _defaults(khepera.run)
-    for k in ("pop_size", "seed", "chunk", "steps", "eval_steps", "out", "sensor_noise", "noise"):
+    for k in ("pop_size", "seed", "chunk", "steps", "eval_steps", "out", "sensor_noise", "noise", "noise_check"):
         assert getattr(kh, k) == want[k], k
     assert kh.conditions == list(want["conditions"])
     assert want["runs"] == khepera.REDUCED["runs"] and want["generations"] == khepera.REDUCED["generations"]
@@ -141,6 +141,7 @@ def test_commands_print_no_warp_notice(tmp_path):
     (["khepera", "--sensor-noise", "nan"], "--sensor-noise must be in [0, 1)"),
     (["khepera", "--sensor-noise", "lots"], "--sensor-noise must be a number"),
     (["khepera", "--noise", "redrawn"], "--noise redrawn needs --sensor-noise > 0"),
+    (["khepera", "--noise-check", "1.5"], "--noise-check must be in [0, 1)"),
     (["khepera", "--noise", "fresh"], "invalid choice"),
 ])
 def test_commands_refuse_bad_arguments(argv, message, capsys):

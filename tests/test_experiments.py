@@ -84,6 +84,13 @@ def test_table2_experiment_layout():
     assert rows[4].startswith("| **rfvjax RFV + a-priori (paper arena, evolved under sensor noise 0.02)** | 3 x 5 |")
     assert rows[6] == ("| rfvjax RFV + a-priori (paper arena, evolved under sensor noise 0.02), each run's best "
                        "without the noise it evolved under | 3 x 5 | 0.1500 | 0.2000 | 0.0004 | 0.0200 | | | |")
+    # A noise-free run's bests scored under sensor noise they never evolved with: a row of their own.
+    checked = {**cond, "fitness_under_noise": {"mean": 0.1, "best": 0.12, "var": 0.0001, "draws": 8,
+                                               "noise_std": 0.02}}
+    rows = khepera.table2([{**s, "protocol": {"runs": 3, "generations": 5, "arena": "paper", "sensor_noise": 0.0},
+                            "conditions": {"plain": checked}}]).splitlines()
+    assert rows[6] == ("| rfvjax RFV (paper arena), each run's best under sensor noise 0.02, never evolved with (ours; "
+                       "mean of 8 draws) | 3 x 5 | 0.1000 | 0.1200 | 0.0001 | 0.0100 | | | |")
     rows = khepera.table2([s], benchmark=True).splitlines()
     assert [r.split(" |")[0] for r in rows[4:7]] == [
         "| rfvjax RFV + a-priori (paper arena, evolved under sensor noise 0.02)",

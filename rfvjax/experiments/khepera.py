@@ -59,6 +59,7 @@ LIGHT_SEEN = 0.0  # a lamp counts as seen when the mean light input is above thi
 # was picked on).
 NOISE_STREAM = 1000
 FRESH_DRAWS = 8  # fresh noise realisations per best
+NOISE_CHECK = 0.02  # the sensor noise a noise-free run's bests are also scored under (the noisy runs' level)
 NOISE_MODES = ("frozen", "redrawn")
 PICK_CANDIDATES = 5  # redrawn noise: the final population's best by their last noisy fitness, and the best ever
 
@@ -157,11 +158,14 @@ def table2(summaries, *, benchmark: bool = False) -> str:
                         + [f"{r['wall_time_s'] / 60:.1f}"] * len(wall))
             # Each condition's further rows: its bests re-evaluated alone (summaries from before
             # that have none) and, for runs evolved under sensor noise, without it.
-            more = []
+            more, checked = [], r.get("fitness_under_noise", {})
             for key, label in (("fitness_alone", "each run's best re-evaluated alone"),
                                ("fitness_noise_free", "each run's best without the noise it evolved under"),
                                ("fitness_fresh_noise", "each run's best under fresh noise (mean of "
-                                f"{r.get('fitness_fresh_noise', {}).get('draws')} draws)")):
+                                f"{r.get('fitness_fresh_noise', {}).get('draws')} draws)"),
+                               ("fitness_under_noise", "each run's best under sensor noise "
+                                f"{checked.get('noise_std', 0):g}, never evolved with (ours; mean of "
+                                f"{checked.get('draws')} draws)")):
                 a = r.get(key)
                 if a is not None:
                     more.append([f"{name}, {label}", rxg, f"{a['mean']:.4f}", f"{a['best']:.4f}", f"{a['var']:.4f}",
@@ -196,7 +200,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         seed: int = 0, pop_size: int = 50, chunk: int = 5, apriori=None, conditions=("plain", "apriori"),
         steps: int = 500, eval_steps: int = 800, resume: bool = False, progress: bool = True,
         arena: str = "paper", out_of_hull: str | None = None, sensor_noise: float = 0.0,
-        noise: str = "frozen") -> dict:
+        noise: str = "frozen", noise_check: float = NOISE_CHECK) -> dict:
     """Runs the protocol for each condition and writes the results folder; returns the summary.
 
     The defaults are a reduced protocol (:data:`REDUCED`; :data:`FULL` is the paper's);
@@ -224,6 +228,10 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         evaluation, so each run's best is picked again: among the best ever and the final
         population's best :data:`PICK_CANDIDATES` - 1, the highest mean over :data:`FRESH_DRAWS`
         draws of a stream of its own; it is reported under other fresh draws.
+      noise_check: for a noise-free run, each run's best is also scored under Gaussian sensor
+        noise of this std (:data:`FRESH_DRAWS` draws, ``fitness_under_noise``; 0: skip). Ours,
+        not the paper's: real and simulated Khepera sensors are noisy, and on the paper arena a
+        noise-free score overstates what a controller does with noisy readings.
     """
     if runs < 1 or generations < 1 or pop_size < 2 or chunk < 1 or steps < 1 or eval_steps < 1:
         raise ValueError("runs, generations, chunk, steps and eval_steps must be >= 1 and pop_size >= 2")
@@ -238,6 +246,8 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         raise ValueError(f"noise must be one of {', '.join(NOISE_MODES)}, got {noise!r}")
     if noise == "redrawn" and not sensor_noise:
         raise ValueError("noise='redrawn' needs sensor_noise > 0 (there is nothing to redraw)")
+    if not (0 <= noise_check < 1):
+        raise ValueError(f"noise_check must be in [0, 1), got {noise_check!r}")
     redraw = noise == "redrawn"
     import jax
     import matplotlib
@@ -280,12 +290,15 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         _pick_under_fresh_noise(world, spec, train_config, pick, finals, best, res, conditions, runs)
     else:
         _reevaluate_alone(fitness, best, res, conditions, runs)
+    fresh = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM + 1)
+    if not sensor_noise and noise_check:
+        _reevaluate_fresh_noise(world, spec, sim.TaskConfig(steps=steps, sensor_noise=noise_check), fresh, best, res,
+                                conditions, runs, field="fitness_under_noise", noise_std=noise_check)
     eval_config, eval_key = sim.TaskConfig(steps=eval_steps, sensor_noise=sensor_noise), None
     if sensor_noise:
         _reevaluate_noise_free(sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps)), best, res, conditions, runs)
         # Noise the GA never saw: is the best owed to its one frozen realisation? The final
         # evaluation takes fresh noise too, since these controllers are made for noisy readings.
-        fresh = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM + 1)
         _reevaluate_fresh_noise(world, spec, train_config, fresh, best, res, conditions, runs)
         eval_key = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM + 2)
     # Under noise the light input is never exactly 0 (the mean of 8 clipped readings sits near
@@ -310,6 +323,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
                 **ga_settings(config),
                 "capacity": spec.capacity, "init_rules": list(config.init_rules), "train": list(TRAIN),
                 "held_out": list(HELD_OUT), "steps": steps, "eval_steps": eval_steps, "sensor_noise": sensor_noise,
+                **({} if sensor_noise else {"noise_check": noise_check}),
                 "light_seen_threshold": light_seen,
                 "apriori_rules": str(apriori_path) if "apriori" in conditions else None,
                 "full_protocol": runs == FULL["runs"] and generations == FULL["generations"] and pop_size == 50}
@@ -467,14 +481,16 @@ def _stacked(best, conditions):
     return Controller(*(jax.numpy.asarray(a) for a in pop))
 
 
-def _reevaluate_fresh_noise(world, spec, config, key, best, res, conditions, runs, draws: int = FRESH_DRAWS) -> None:
+def _reevaluate_fresh_noise(world, spec, config, key, best, res, conditions, runs, draws: int = FRESH_DRAWS, *,
+                            field: str = "fitness_fresh_noise", **extra) -> None:
     """Adds to ``res`` each run's best on the training scenarios under ``draws`` noise
-    realisations it never met (``fitness_fresh_noise``: the mean over draws, per run)."""
+    realisations it never met (``field``, default ``fitness_fresh_noise``: the mean over draws,
+    per run, with ``extra`` recorded beside the statistics)."""
     f = _mean_under_fresh_noise(world, spec, _stacked(best, conditions), config, key, draws)
     for k, cond in enumerate(conditions):
         per = f[k * runs:(k + 1) * runs]
-        res[cond].update({"fitness_fresh_noise": {**stats(per, maximize=True), "draws": draws},
-                          "fitness_fresh_noise_per_run": per.tolist()})
+        res[cond].update({field: {**stats(per, maximize=True), "draws": draws, **extra},
+                          f"{field}_per_run": per.tolist()})
 
 
 def _evaluate_all(spec, everything, best, conditions, config, key=None):
