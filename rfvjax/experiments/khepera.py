@@ -157,7 +157,8 @@ def table2(summaries, *, benchmark: bool = False) -> str:
                          f"{r['held_out_turns_correct_mean']:.0%}", f"{b['semantics']:.2f}"]
                         + [f"{r['wall_time_s'] / 60:.1f}"] * len(wall))
             # Each condition's further rows: its bests re-evaluated alone (summaries from before
-            # that have none) and, for runs evolved under sensor noise, without it.
+            # that have none), for runs evolved under sensor noise without it and under fresh
+            # noise, and for noise-free runs under the noise of --noise-check.
             more, checked = [], r.get("fitness_under_noise", {})
             for key, label in (("fitness_alone", "each run's best re-evaluated alone"),
                                ("fitness_noise_free", "each run's best without the noise it evolved under"),
