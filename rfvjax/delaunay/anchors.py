@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from rfvjax.delaunay.basis import clean_prices, inverse, is_basic, lex_argmin, lex_clamp, lex_negative, refactor
 from rfvjax.delaunay.compaction import finish_lanes
 from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances
-from rfvjax.delaunay.simplex import primal_fallback, recover, solve_dual, solve_primal
+from rfvjax.delaunay.simplex import recover, recover_batch, solve_dual, solve_primal
 from rfvjax.ordered import fsum, matmul, matvec, vecmat
 
 __all__ = ["Anchors", "build_anchors", "solve_from_anchors", "solve_chunk"]
@@ -164,8 +164,6 @@ def solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 5
     run = lambda tab, idx: jax.vmap(lambda t: _tableau_run(ss, t, MAX_DUAL_PIVOTS))(tab)  # noqa: E731
     tab = finish_lanes(tab, todo, max(1, Q // 4), 2, run)
     st = jax.vmap(lambda t, s0, q: _tableau_finish(ss, t, s0, q))(tab, start, qs)
-    # Chunk-level branch: the fallback's set-up is only paid by chunks that need it.
-    fallback = jax.vmap(lambda s, q: primal_fallback(ss, s, q))
-    st = jax.lax.cond(jnp.all(st.converged), lambda: st, lambda: fallback(st, qs))
+    st = recover_batch(ss, st, qs, shared_sites=True)  # the fallback's set-up only where needed
     primal = lambda: jax.vmap(lambda q: solve_primal(ss, q))(qs)  # noqa: E731
     return jax.lax.cond(jnp.any(anchors.valid), lambda: st, primal)

@@ -199,7 +199,9 @@ def recover(ss: SiteSet, st: LPState, x) -> LPState:
     return jax.lax.cond(st.converged, lambda: st, lambda: primal_fallback(ss, st, x))
 
 
-def recover_batch(ss: SiteSet, st: LPState, x) -> LPState:
-    """:func:`recover` for a batch (leading axis of ss, st, x) behind one batch-level branch, so
-    the common case (every lane converged) costs a reduction, not a primal set-up per lane."""
-    return jax.lax.cond(jnp.all(st.converged), lambda: st, lambda: jax.vmap(primal_fallback)(ss, st, x))
+def recover_batch(ss: SiteSet, st: LPState, x, *, shared_sites: bool = False) -> LPState:
+    """:func:`recover` for a batch (leading axis of st, x, and of ss unless ``shared_sites``:
+    then one site set serves every lane) behind one batch-level branch, so the common case
+    (every lane converged) costs a reduction, not a primal set-up per lane."""
+    fallback = jax.vmap(primal_fallback, in_axes=(None if shared_sites else 0, 0, 0))
+    return jax.lax.cond(jnp.all(st.converged), lambda: st, lambda: fallback(ss, st, x))
