@@ -130,7 +130,7 @@ def _khepera(args) -> int:
                     chunk=args.chunk, apriori=args.apriori, conditions=args.conditions, steps=args.steps,
                     eval_steps=args.eval_steps, resume=args.resume, progress=not args.no_progress, arena=args.arena,
                     out_of_hull=args.out_of_hull, sensor_noise=args.sensor_noise, noise=args.noise,
-                    noise_check=args.noise_check)
+                    noise_check=args.noise_check, simulator_noise=args.simulator_noise)
     except BAD_FILE_ERRORS as e:
         return _fail("khepera", e)
     return 0
@@ -459,14 +459,20 @@ def build_parser() -> argparse.ArgumentParser:
                     help="evolve under Gaussian noise of this std on every normalised sensor reading, one frozen "
                          "realisation per training scenario (default 0: none, the paper states none); the bests "
                          "are also re-evaluated without it and under fresh noise")
+    kh.add_argument("--simulator-noise", action="store_true",
+                    help="evolve under the noise of the simulator the paper used (Michel's Khepera Simulator 2.0: "
+                         "+-10%% on proximity, +-5%% on light, +-10%% on each move's length, +-5%% on its turn), "
+                         "frozen or redrawn as --noise says; alone or with --sensor-noise")
     kh.add_argument("--noise", choices=list(khepera.NOISE_MODES), default=kh_run["noise"],
-                    help="with --sensor-noise: 'frozen', one realisation for the whole run, or 'redrawn', new "
-                         "noise every generation (each run's best then picked again under fresh draws) "
+                    help="with --sensor-noise or --simulator-noise: 'frozen', one realisation for the whole run, "
+                         "or 'redrawn', new noise every generation (each run's best then picked again under fresh "
+                         "draws) "
                          f"(default: {kh_run['noise']})")
     kh.add_argument("--noise-check", type=_unit_fraction("--noise-check"), default=kh_run["noise_check"],
                     metavar="STD",
-                    help="without --sensor-noise: also score each run's best under sensor noise of this std, "
-                         f"{khepera.FRESH_DRAWS} fresh draws (default {kh_run['noise_check']:g}; 0: skip)")
+                    help="without --sensor-noise or --simulator-noise: also score each run's best under sensor "
+                         f"noise of this std, {khepera.FRESH_DRAWS} fresh draws "
+                         f"(default {kh_run['noise_check']:g}; 0: skip)")
     ru = sub.add_parser("rules", help="print a rule base as if-then text; with --trajectory, how much each rule fires",
                         description="Prints the rules of a rule file (or of the best controllers of an `rfvjax "
                                     "khepera` results folder) as if-then text with the input and output names. "
@@ -493,8 +499,8 @@ def main(argv=None) -> int:
             ap.error("--pop-size must be >= 2")
         if len(set(args.conditions)) != len(args.conditions):
             ap.error("--conditions must not repeat a condition")
-        if args.noise == "redrawn" and not args.sensor_noise:
-            ap.error("--noise redrawn needs --sensor-noise > 0")
+        if args.noise == "redrawn" and not (args.sensor_noise or args.simulator_noise):
+            ap.error("--noise redrawn needs --sensor-noise > 0 or --simulator-noise")
         _use_all_cores()
         _import_mjx_quietly()
         return _khepera(args)

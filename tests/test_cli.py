@@ -32,7 +32,8 @@ def test_defaults_come_from_the_experiments():
     ft = FinetuneConfig()
     assert (pl.ft_every, pl.ft_steps, pl.ft_top, pl.ft_lr) == (ft.every, ft.steps, ft.top, ft.learning_rate)
     kh, want = ap.parse_args(["khepera"]), _defaults(khepera.run)
-    for k in ("pop_size", "seed", "chunk", "steps", "eval_steps", "out", "sensor_noise", "noise", "noise_check"):
+    for k in ("pop_size", "seed", "chunk", "steps", "eval_steps", "out", "sensor_noise", "noise", "noise_check",
+              "simulator_noise"):
         assert getattr(kh, k) == want[k], k
     assert kh.conditions == list(want["conditions"])
     assert want["runs"] == khepera.REDUCED["runs"] and want["generations"] == khepera.REDUCED["generations"]

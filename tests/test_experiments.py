@@ -84,6 +84,11 @@ def test_table2_experiment_layout():
     assert rows[4].startswith("| **rfvjax RFV + a-priori (paper arena, evolved under sensor noise 0.02)** | 3 x 5 |")
     assert rows[6] == ("| rfvjax RFV + a-priori (paper arena, evolved under sensor noise 0.02), each run's best "
                        "without the noise it evolved under | 3 x 5 | 0.1500 | 0.2000 | 0.0004 | 0.0200 | | | |")
+    sim_noise = {**s, "protocol": {**s["protocol"], "sensor_noise": 0.0, "simulator_noise": True,
+                                   "noise": "redrawn"}}
+    assert khepera.table2([sim_noise]).splitlines()[4].startswith(
+        "| **rfvjax RFV + a-priori (paper arena, evolved under the simulator's noise redrawn every generation; "
+        "GA figures: best single noisy evaluations)** |")
     # A noise-free run's bests scored under sensor noise they never evolved with: a row of their own.
     checked = {**cond, "fitness_under_noise": {"mean": 0.1, "best": 0.12, "var": 0.0001, "draws": 8,
                                                "noise_std": 0.02}}
@@ -202,3 +207,12 @@ def test_khepera_run_under_frozen_sensor_noise(tmp_path):
     assert "redrawn every generation" in (tmp_path / "r" / "table.md").read_text()
     with pytest.raises(ValueError, match="task"):
         khepera.run(tmp_path / "r", sensor_noise=0.05, resume=True, **{**kw, "generations": 2})
+    # The simulator's noise: recorded, its light floor raises the "lamp seen" threshold, and it is
+    # part of the task too.
+    m = khepera.run(tmp_path / "m", simulator_noise=True, conditions=("plain",), **kw)
+    assert m["protocol"]["simulator_noise"] and m["protocol"]["noise"] == "frozen"
+    assert m["protocol"]["light_seen_threshold"] == pytest.approx(25 / 450)
+    assert "fitness_noise_free" in m["conditions"]["plain"] and "fitness_under_noise" not in m["conditions"]["plain"]
+    assert "evolved under the simulator's noise" in (tmp_path / "m" / "table.md").read_text()
+    with pytest.raises(ValueError, match="task"):
+        khepera.run(tmp_path / "m", resume=True, conditions=("plain",), **kw)

@@ -54,7 +54,7 @@ def test_fitness_is_the_same_alone_in_any_slot_and_any_batch():
 def test_noise_follows_the_scenario_not_the_slot():
     (state, _), _ = _evolved()
     pop = jax.tree.map(lambda a: jnp.asarray(a).reshape((-1,) + a.shape[2:]), state.population)
-    noisy = sim.TaskConfig(steps=40, sensor_noise=0.05, motor_noise=0.05)
+    noisy = sim.TaskConfig(steps=40, sensor_noise=0.05, motor_noise=0.05, simulator_noise=True)
     ev = jax.jit(lambda p, k: sim.evaluate(WORLD, SPEC, p, noisy, k).per_scenario)
     key = jax.random.key(7)
     a = np.asarray(ev(pop, key))

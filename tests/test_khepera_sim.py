@@ -186,6 +186,80 @@ def test_population_evaluation_matches_a_python_loop_over_native_mujoco():
         np.testing.assert_allclose(ev.per_scenario[p], env.fitness, rtol=2e-3, atol=1e-4)
 
 
+def _michel_reference(u, prox, lum):
+    """The simulator's noise in its own raw integers (robot.c), by plain Python loops: proximity
+    0..1023, light 500 (dark) to 50 (brightest), with the uniforms the library draws."""
+    p_out, l_out = [], []
+    for i in range(len(prox)):
+        raw = prox[i] * 1023.0
+        if raw < 7:
+            p_out.append(min(int(u[0][i] * 7), 6) / 1023.0)  # Rnd(7): the idle sensor's flicker
+        elif raw > 1022:
+            p_out.append(1.0)
+        else:
+            p_out.append(min(1023.0, raw * (0.9 + 0.2 * u[1][i])) / 1023.0)
+        raw_light = 500.0 - 450.0 * lum[i]
+        w = 0.05 * (2 * u[2][i] - 1)  # (Rnd(200) - 100) / 2000, made continuous
+        l_out.append(min(1.0, max(0.0, (500.0 - raw_light * (1 - w)) / 450.0)))
+    return np.array(p_out), np.array(l_out)
+
+
+def test_simulator_noise_follows_the_simulators_rules():
+    prox = jnp.array([0.0, 0.003, 0.0068, 0.0069, 0.5, 0.9, 0.9995, 1.0], jnp.float32)
+    lum = jnp.array([0.0, 0.0, 0.1, 0.5, 1.0, 0.0, 0.3, 0.0], jnp.float32)
+    f = jax.jit(jax.vmap(sim.simulator_sensor_noise, in_axes=(0, None, None)))
+    keys = jax.random.split(jax.random.key(0), 4000)
+    P, L = (np.asarray(a, np.float64) for a in f(keys, prox, lum))
+    for j in (0, 1, 2, 3):  # the same uniforms the function draws
+        u = np.asarray(jax.random.uniform(keys[j], (3, 8), jnp.float32), np.float64)
+        ref_p, ref_l = _michel_reference(u, np.asarray(prox, np.float64), np.asarray(lum, np.float64))
+        np.testing.assert_allclose(P[j], ref_p, atol=2e-6)
+        np.testing.assert_allclose(L[j], ref_l, atol=2e-6)
+    # Nothing in range: integers 0..6 of 1023, each of them drawn; never the noise-free 0 alone.
+    assert set(np.round(P[:, :3] * 1023).astype(int).ravel()) == set(range(7))
+    ratio = P[:, 4:6] / np.asarray(prox[4:6])
+    assert ratio.min() >= 0.9 - 1e-6 and ratio.max() < 1.1 and ratio.max() > 1.09 and ratio.min() < 0.91
+    assert np.all(P[:, 6:] == 1.0)  # saturated readings stay saturated
+    # Light: the dark reads up to 25 of 450 above 0, half the time 0 (clipped); full light stays near 1.
+    assert 0 < L[:, 0].max() <= 25 / 450 + 1e-6 and 0.4 < np.mean(L[:, 0] == 0) < 0.6
+    assert np.all(L[:, 4] > 1 - 2.5 / 450 - 1e-6)
+    # Moves: the common speed scaled by [0.9, 1.1), the half difference by [0.95, 1.05).
+    motors = jnp.array([[1.0, 1.0], [0.5, -0.5], [0.2, 0.6]], jnp.float32)
+    M = np.asarray(jax.jit(jax.vmap(sim.simulator_motor_noise, in_axes=(0, None)))(keys, motors), np.float64)
+    turn = (M[..., 1] - M[..., 0]) / 2
+    for r, f in ((0, 1.0), (2, 0.4)):
+        fwd = M[:, r].mean(-1) / f
+        assert 0.9 - 1e-6 <= fwd.min() < 0.91 and 1.09 < fwd.max() < 1.1
+    np.testing.assert_array_equal(M[:, 0, 0], M[:, 0, 1])  # straight stays straight
+    np.testing.assert_allclose(M[:, 1].mean(-1), 0.0, atol=1e-7)  # a spin on the spot stays one
+    for r, t in ((1, -0.5), (2, 0.2)):
+        assert 0.95 - 1e-6 <= (turn[:, r] / t).min() < 0.96 and 1.04 < (turn[:, r] / t).max() < 1.05
+    cfg = sim.TaskConfig(steps=80, simulator_noise=True)
+    assert cfg.noisy
+    with pytest.raises(ValueError, match="explicit key"):
+        sim.evaluate(WORLD2, SPEC, _controllers(), cfg)
+
+
+@pytest.mark.slow
+def test_simulator_noise_scales_each_move_and_not_the_command():
+    def straight(x, memory):
+        return jnp.array([0.5, 0.5], jnp.float32), memory
+
+    cfg = sim.TaskConfig(steps=30, simulator_noise=True)
+    _, _, tr = jax.jit(lambda k: sim.run_policy(WORLD2, straight, policies.MEMORY0, cfg, k))(jax.random.key(5))
+    pose = np.asarray(tr["pose"], np.float64)
+    # The velocity actuators track a command within a step, so each move is the commanded one
+    # scaled by the simulator's factor in [0.9, 1.1).
+    ratio = np.linalg.norm(np.diff(pose[..., :2], axis=1), axis=-1) / (
+        0.5 * WORLD2.settings.robot.max_speed * mjcf.CONTROL_PERIOD)
+    assert 0.9 - 1e-3 <= ratio.min() < 0.93 and 1.07 < ratio.max() < 1.1 + 1e-3
+    assert not np.allclose(ratio[0], ratio[1])  # each scenario has its own draws
+    np.testing.assert_array_equal(pose[..., 2], np.broadcast_to(pose[:, :1, 2], pose.shape[:2]))  # straight
+    np.testing.assert_array_equal(np.asarray(tr["motors"]), 0.5)  # the fitness reads the command
+    # An idle sensor flickers (0..6 of 1023): an input, the mean of two readings, is 0 only when both read 0.
+    assert np.mean(np.asarray(tr["inputs"])[..., :4] == 0) < 0.1
+
+
 @pytest.mark.slow
 def test_noise_needs_a_key_and_is_reproducible():
     noisy = sim.TaskConfig(steps=80, sensor_noise=0.05, motor_noise=0.1)

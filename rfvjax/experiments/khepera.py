@@ -146,9 +146,11 @@ def table2(summaries, *, benchmark: bool = False) -> str:
         for cond, r in s["conditions"].items():
             f, b = r["fitness"], r["best_controller"]
             where = [f"{arena} arena"] if arena else []
-            if pr.get("sensor_noise"):  # evolved under sensor noise: ours, not the paper's protocol
+            if pr.get("sensor_noise") or pr.get("simulator_noise"):  # evolved under noise
                 redrawn = pr.get("noise") == "redrawn"  # summaries from before redrawn noise: frozen
-                where.append(f"evolved under sensor noise {pr['sensor_noise']:g}"
+                kinds = ([f"sensor noise {pr['sensor_noise']:g}"] if pr.get("sensor_noise") else []) + (
+                    ["the simulator's noise"] if pr.get("simulator_noise") else [])
+                where.append(f"evolved under {' and '.join(kinds)}"
                              + (" redrawn every generation; GA figures: best single noisy evaluations"
                                 if redrawn else ""))
             name = f"rfvjax {CONDITIONS[cond]}" + (f" ({', '.join(where)})" if where else "")
@@ -201,7 +203,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         seed: int = 0, pop_size: int = 50, chunk: int = 5, apriori=None, conditions=("plain", "apriori"),
         steps: int = 500, eval_steps: int = 800, resume: bool = False, progress: bool = True,
         arena: str = "paper", out_of_hull: str | None = None, sensor_noise: float = 0.0,
-        noise: str = "frozen", noise_check: float = NOISE_CHECK) -> dict:
+        noise: str = "frozen", noise_check: float = NOISE_CHECK, simulator_noise: bool = False) -> dict:
     """Runs the protocol for each condition and writes the results folder; returns the summary.
 
     The defaults are a reduced protocol (:data:`REDUCED`; :data:`FULL` is the paper's);
@@ -229,6 +231,10 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         evaluation, so each run's best is picked again: among the best ever and the final
         population's best :data:`PICK_CANDIDATES` - 1, the highest mean over :data:`FRESH_DRAWS`
         draws of a stream of its own; it is reported under other fresh draws.
+      simulator_noise: evolve under the noise of the simulator the paper used (Michel's Khepera
+        Simulator 2.0: uniform, mostly multiplicative noise on every reading and every move,
+        :func:`rfvjax.tasks.khepera.sim.simulator_sensor_noise`), frozen or redrawn as ``noise``
+        says, and treated as ``sensor_noise`` is above (alone or with it).
       noise_check: for a noise-free run, each run's best is also scored under Gaussian sensor
         noise of this std (:data:`FRESH_DRAWS` draws, ``fitness_under_noise``; 0: skip). Ours,
         not the paper's: real and simulated Khepera sensors are noisy, and on the paper arena a
@@ -245,11 +251,12 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         raise ValueError(f"sensor_noise must be in [0, 1), got {sensor_noise!r}")
     if noise not in NOISE_MODES:
         raise ValueError(f"noise must be one of {', '.join(NOISE_MODES)}, got {noise!r}")
-    if noise == "redrawn" and not sensor_noise:
-        raise ValueError("noise='redrawn' needs sensor_noise > 0 (there is nothing to redraw)")
+    if noise == "redrawn" and not (sensor_noise or simulator_noise):
+        raise ValueError("noise='redrawn' needs sensor_noise > 0 or simulator_noise (there is nothing to redraw)")
     if not (0 <= noise_check < 1):
         raise ValueError(f"noise_check must be in [0, 1), got {noise_check!r}")
     redraw = noise == "redrawn"
+    noisy = bool(sensor_noise) or bool(simulator_noise)
     import jax
     import matplotlib
 
@@ -270,19 +277,23 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     world = sim.make_world(train)
     # One function object: one compilation. Its own stream of the seed for the frozen noise, so
     # the GA's keys are those of a noise-free run.
-    noise_key = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM) if sensor_noise and not redraw else None
-    train_config = sim.TaskConfig(steps=steps, sensor_noise=sensor_noise)
+    noise_key = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM) if noisy and not redraw else None
+    train_config = sim.TaskConfig(steps=steps, sensor_noise=sensor_noise, simulator_noise=bool(simulator_noise))
     fitness = sim.fitness_fn(world, spec, train_config, key=noise_key, redraw=redraw)
     bound = sim.fitness_bound(train, steps)
     config = GAConfig(spec, pop_size=pop_size, maximize=True, init_rules=(spec.n_rule_inputs + 1, 16))
     print(f"Khepera light-signal task ({arena} arena): {', '.join(conditions)}; {runs} runs x {generations} "
           f"generations, "
           f"population {pop_size}, {len(train)} scenarios x {steps} steps"
-          + (f", sensor noise {sensor_noise} ({noise})" if sensor_noise else "") + f", on {len(jax.devices())} "
+          + (f", sensor noise {sensor_noise}" if sensor_noise else "")
+          + (", the simulator's noise" if simulator_noise else "") + (f" ({noise})" if noisy else "")
+          + f", on {len(jax.devices())} "
           f"{jax.devices()[0].platform} device(s); results go to {out.resolve()}")
     compile_s = compile_clock()
     # A frozen-noise task records only its level, as it did before redrawn noise existed.
-    task = None if not sensor_noise else {"sensor_noise": sensor_noise, **({"noise": noise} if redraw else {})}
+    task = None if not noisy else {**({"sensor_noise": sensor_noise} if sensor_noise else {}),
+                                   **({"simulator_noise": True} if simulator_noise else {}),
+                                   **({"noise": noise} if redraw else {})}
     res, best, curves, walls, finals = _protocol(out, fitness, config, conditions, apriori_ctrl, seed=seed, runs=runs,
                                                  generations=generations, chunk=chunk, resume=resume,
                                                  progress=progress, task=task, keyed=redraw)
@@ -292,11 +303,12 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     else:
         _reevaluate_alone(fitness, best, res, conditions, runs)
     fresh = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM + 1)
-    if not sensor_noise and noise_check:
+    if not noisy and noise_check:
         _reevaluate_fresh_noise(world, spec, sim.TaskConfig(steps=steps, sensor_noise=noise_check), fresh, best, res,
                                 conditions, runs, field="fitness_under_noise", noise_std=noise_check)
-    eval_config, eval_key = sim.TaskConfig(steps=eval_steps, sensor_noise=sensor_noise), None
-    if sensor_noise:
+    eval_config, eval_key = sim.TaskConfig(steps=eval_steps, sensor_noise=sensor_noise,
+                                         simulator_noise=bool(simulator_noise)), None
+    if noisy:
         _reevaluate_noise_free(sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps)), best, res, conditions, runs)
         # Noise the GA never saw: is the best owed to its one frozen realisation? The final
         # evaluation takes fresh noise too, since these controllers are made for noisy readings.
@@ -304,7 +316,9 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         eval_key = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM + 2)
     # Under noise the light input is never exactly 0 (the mean of 8 clipped readings sits near
     # 0.4 std with a spread near 0.2 std): "a lamp was seen" needs a reading above that floor.
-    light_seen = LIGHT_SEEN + 3 * sensor_noise
+    # The simulator's dark reads up to 25 of 450 above 0 (and a mean of 8 readings no more).
+    light_seen = LIGHT_SEEN + 3 * sensor_noise + (sim.SIM_LIGHT_DARK * sim.SIM_LIGHT_GAIN / sim.SIM_LIGHT_SPAN
+                                                  if simulator_noise else 0.0)
     ev, tr = _evaluate_all(spec, everything, best, conditions, eval_config, eval_key)
     compile_s = compile_s()
     _analyse_conditions(res, ev, tr, everything, HELD_OUT, conditions, runs, light_seen)
@@ -320,11 +334,12 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     _figures(out, res, curves, tr, everything, conditions, runs=runs, generations=generations, eval_steps=eval_steps,
              light_seen=light_seen)
     protocol = {"arena": arena, "runs": runs, "generations": generations, "pop_size": pop_size, "seed": seed,
-                **({"noise": noise} if sensor_noise else {}),
+                **({"noise": noise} if noisy else {}),
                 **ga_settings(config),
                 "capacity": spec.capacity, "init_rules": list(config.init_rules), "train": list(TRAIN),
                 "held_out": list(HELD_OUT), "steps": steps, "eval_steps": eval_steps, "sensor_noise": sensor_noise,
-                **({} if sensor_noise else {"noise_check": noise_check}),
+                **({"simulator_noise": True} if simulator_noise else {}),
+                **({} if noisy else {"noise_check": noise_check}),
                 "light_seen_threshold": light_seen,
                 "apriori_rules": str(apriori_path) if "apriori" in conditions else None,
                 "full_protocol": runs == FULL["runs"] and generations == FULL["generations"] and pop_size == 50}

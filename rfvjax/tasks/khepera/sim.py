@@ -55,7 +55,8 @@ from rfvjax.tasks.khepera.geometry import bilinear
 from rfvjax.tasks.khepera.scenario import stack_lamps
 
 __all__ = ["TaskConfig", "Settings", "World", "Env", "make_world", "make_spec", "contact_distances", "evaluate",
-           "fitness_fn", "run_policy", "Evaluation", "evaluate_jit", "run_policy_jit", "fitness_bound"]
+           "fitness_fn", "run_policy", "Evaluation", "evaluate_jit", "run_policy_jit", "fitness_bound",
+           "simulator_sensor_noise", "simulator_motor_noise"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,13 +65,18 @@ class TaskConfig:
 
     Attributes:
       steps: control steps per scenario (the paper's s = 500).
-      sensor_noise: std of Gaussian noise added to every normalised reading (0 = off).
-      motor_noise: std of Gaussian noise added to both motor commands (0 = off).
+      sensor_noise: std of Gaussian noise added to every normalised reading (0 = off). Ours.
+      motor_noise: std of Gaussian noise added to both motor commands (0 = off). Ours.
+      simulator_noise: the noise of the simulator the paper used (Michel's Khepera Simulator
+        2.0, :func:`simulator_sensor_noise` and :func:`simulator_motor_noise`): uniform and
+        mostly multiplicative, on every reading and every move. Applied before the Gaussian
+        noise above when both are on.
     """
 
     steps: int = 500
     sensor_noise: float = 0.0
     motor_noise: float = 0.0
+    simulator_noise: bool = False
 
     def __post_init__(self):
         if self.steps < 1:
@@ -80,7 +86,7 @@ class TaskConfig:
 
     @property
     def noisy(self) -> bool:
-        return self.sensor_noise > 0 or self.motor_noise > 0
+        return self.sensor_noise > 0 or self.motor_noise > 0 or self.simulator_noise
 
 
 @jax.tree_util.register_static
@@ -220,11 +226,63 @@ def _sense(world: World, config: TaskConfig, d, sid, key):
                    jnp.concatenate([axis, lamps - centre]), world.boxes, jnp)
     prox = robot.proximity(t[:8], jnp, world.settings.robot)
     lum = robot.light(xy, axis, lamps, world.lamp_on[sid], t[8:] >= 1.0, jnp)
+    if config.simulator_noise:
+        key, k = jax.random.split(key)
+        prox, lum = simulator_sensor_noise(k, prox, lum)
     if config.sensor_noise > 0:
         key, k = jax.random.split(key)
         noise = config.sensor_noise * jax.random.normal(k, (2, 8), prox.dtype)
         prox, lum = jnp.clip(prox + noise[0], 0, 1), jnp.clip(lum + noise[1], 0, 1)
     return prox, lum, key
+
+
+# Michel's Khepera Simulator 2.0 (the simulator the paper cites), read from its source robot.c
+# (IRSensorDistanceValue, IRSensorLightValue, SolveEffectors; 1995-96). Its readings are raw
+# integers: proximity 0..1023 (1023 = touching), light 500 (dark) down to 50 (brightest).
+# rfvjax's normalised readings map onto them as proximity = raw / 1023, light = (500 - raw) / 450.
+SIM_IR_FULL_SCALE = 1023.0
+SIM_IR_FLOOR = 7  # raw proximity below this reads a uniform integer in 0..6: the idle sensor's flicker
+SIM_IR_GAIN = 0.10  # otherwise the raw value is scaled by a uniform factor in [0.9, 1.1), capped at 1023
+SIM_LIGHT_DARK, SIM_LIGHT_SPAN = 500.0, 450.0
+SIM_LIGHT_GAIN = 0.05  # the raw light value is scaled by a uniform factor in (0.95, 1.05]
+SIM_MOVE_GAIN = 0.10  # each move's translation is scaled by a uniform factor in [0.9, 1.1) ...
+SIM_TURN_GAIN = 0.05  # ... and its rotation by one in [0.95, 1.05)
+
+
+def simulator_sensor_noise(key, prox, lum):
+    """Michel's simulator noise on normalised readings: (key, prox (..., 8), lum (..., 8)) -> (prox, lum).
+
+    Proximity: a reading below 7 of 1023 (nothing in range) becomes a uniform integer 0..6 of
+    1023; one above 1022 of 1023 stays 1 (saturated); any other is scaled by a uniform factor
+    in [0.9, 1.1) and capped at 1. Light: the raw value (500 in the dark) is scaled by a uniform
+    factor in (0.95, 1.05], so the dark reads up to 25 of 450 above or below 0 (clipped at 0:
+    a normalised reading stays in [0, 1]). So noise never leaves the dark-and-free corner of the
+    input cube exactly, as the noise-free paper arena does.
+    """
+    u = jax.random.uniform(key, (3,) + prox.shape, prox.dtype)
+    raw = prox * SIM_IR_FULL_SCALE
+    flicker = jnp.minimum(jnp.floor(u[0] * SIM_IR_FLOOR), SIM_IR_FLOOR - 1) / SIM_IR_FULL_SCALE
+    scaled = jnp.minimum(prox * (1 - SIM_IR_GAIN + 2 * SIM_IR_GAIN * u[1]), 1.0)
+    prox = jnp.where(raw < SIM_IR_FLOOR, flicker, jnp.where(raw > SIM_IR_FULL_SCALE - 1, 1.0, scaled))
+    raw_light = SIM_LIGHT_DARK - SIM_LIGHT_SPAN * lum
+    lum = jnp.clip(lum + raw_light * SIM_LIGHT_GAIN * (2 * u[2] - 1) / SIM_LIGHT_SPAN, 0.0, 1.0)
+    return prox, lum
+
+
+def simulator_motor_noise(key, motors):
+    """Michel's simulator noise on a move: (key, motors (..., 2) in [-1, 1]) -> the wheels' motion.
+
+    The simulator scales each step's translation by a uniform factor in [0.9, 1.1) and its
+    rotation by one in [0.95, 1.05). The robot here moves through its wheels, so the same
+    factors scale the wheels' common speed and their half difference (one translation factor,
+    where the simulator draws one per axis: ours). Not clipped: as in the simulator, a move at
+    full speed may go up to 10% further.
+    """
+    u = jax.random.uniform(key, motors.shape, motors.dtype)
+    forward, turn = fmean(motors), 0.5 * (motors[..., 1] - motors[..., 0])
+    forward = forward * (1 - SIM_MOVE_GAIN + 2 * SIM_MOVE_GAIN * u[..., 0])
+    turn = turn * (1 - SIM_TURN_GAIN + 2 * SIM_TURN_GAIN * u[..., 1])
+    return jnp.stack([forward - turn, forward + turn], -1)
 
 
 def _init_env(world: World, config: TaskConfig, sid, key) -> Env:
@@ -251,6 +309,11 @@ def _loop(world: World, config: TaskConfig, record: bool):
             motors = jnp.clip(motors + config.motor_noise * jax.random.normal(k, (2,), motors.dtype), -1.0, 1.0)
         xy = env.d.qpos[:2]
         v = jnp.clip(fmean(motors), 0.0, 1.0)
+        # The simulator's motor noise is in the move, not in the command the fitness reads.
+        wheels = motors
+        if config.simulator_noise:
+            key, k = jax.random.split(key)
+            wheels = simulator_motor_noise(k, motors)
         a = jnp.max(env.prox)
         dist = jnp.clip(_geodesic(world, env.sid, xy) * world.inv_max_distance[env.sid], 0.0, 1.0)
         term = v * (1 - a) * (1 - dist)
@@ -261,8 +324,9 @@ def _loop(world: World, config: TaskConfig, record: bool):
             arrived = arrived | (env.alive & near)
             term = jnp.where(arrived, 1.0, term)
             motors = jnp.where(arrived, 0.0, motors)  # parked at the target
+            wheels = jnp.where(arrived, 0.0, wheels)
         acc = env.acc + jnp.where(env.alive, term, 0.0)
-        ctrl = jnp.concatenate([motors * world.settings.robot.max_speed,
+        ctrl = jnp.concatenate([wheels * world.settings.robot.max_speed,
                                 jnp.zeros((1,), motors.dtype)]).astype(env.d.ctrl.dtype)
         d = mjx.step(world.mx, env.d.replace(ctrl=ctrl))
         bump = jnp.any(contact_distances(d) < 0)
