@@ -28,6 +28,7 @@ Files are written atomically: an interrupted run leaves the previous complete fi
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -306,8 +307,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     if not noisy and noise_check:
         _reevaluate_fresh_noise(world, spec, sim.TaskConfig(steps=steps, sensor_noise=noise_check), fresh, best, res,
                                 conditions, runs, field="fitness_under_noise", noise_std=noise_check)
-    eval_config, eval_key = sim.TaskConfig(steps=eval_steps, sensor_noise=sensor_noise,
-                                         simulator_noise=bool(simulator_noise)), None
+    eval_config, eval_key = dataclasses.replace(train_config, steps=eval_steps), None
     if noisy:
         _reevaluate_noise_free(sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps)), best, res, conditions, runs)
         # Noise the GA never saw: is the best owed to its one frozen realisation? The final

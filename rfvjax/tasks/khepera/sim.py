@@ -309,11 +309,6 @@ def _loop(world: World, config: TaskConfig, record: bool):
             motors = jnp.clip(motors + config.motor_noise * jax.random.normal(k, (2,), motors.dtype), -1.0, 1.0)
         xy = env.d.qpos[:2]
         v = jnp.clip(fmean(motors), 0.0, 1.0)
-        # The simulator's motor noise is in the move, not in the command the fitness reads.
-        wheels = motors
-        if config.simulator_noise:
-            key, k = jax.random.split(key)
-            wheels = simulator_motor_noise(k, motors)
         a = jnp.max(env.prox)
         dist = jnp.clip(_geodesic(world, env.sid, xy) * world.inv_max_distance[env.sid], 0.0, 1.0)
         term = v * (1 - a) * (1 - dist)
@@ -324,8 +319,13 @@ def _loop(world: World, config: TaskConfig, record: bool):
             arrived = arrived | (env.alive & near)
             term = jnp.where(arrived, 1.0, term)
             motors = jnp.where(arrived, 0.0, motors)  # parked at the target
-            wheels = jnp.where(arrived, 0.0, wheels)
         acc = env.acc + jnp.where(env.alive, term, 0.0)
+        # The simulator's motor noise is in the move, not in the command the fitness reads (and
+        # scales a parked robot's zero to zero).
+        wheels = motors
+        if config.simulator_noise:
+            key, k = jax.random.split(key)
+            wheels = simulator_motor_noise(k, motors)
         ctrl = jnp.concatenate([wheels * world.settings.robot.max_speed,
                                 jnp.zeros((1,), motors.dtype)]).astype(env.d.ctrl.dtype)
         d = mjx.step(world.mx, env.d.replace(ctrl=ctrl))
