@@ -22,11 +22,14 @@ instead tabulates finished ``rfvjax khepera`` results folders next to the paper'
 from __future__ import annotations
 
 import os
+import warnings
 
 from rfvjax import xla  # noqa: E402  (no backend yet)
 
 # The commands' settings (rfvjax.xla); RFVJAX_XLA_DEFAULTS=1 measures without the determinism flags.
 xla.configure(devices="cores", deterministic=not os.environ.get("RFVJAX_XLA_DEFAULTS"))
+if os.environ.get("RFVJAX_XLA_DEFAULTS"):  # jax's defaults on purpose: make_world's warning says nothing new
+    warnings.filterwarnings("ignore", message="jax did not start under rfvjax's XLA settings")
 
 import argparse  # noqa: E402
 import time  # noqa: E402

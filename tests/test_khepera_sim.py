@@ -472,3 +472,16 @@ def test_paper_arena_table3_rules_alone_keep_the_lamp_flag_up_to_the_first_junct
         assert np.abs(xy[:wall + 1, 0]).max() < 1e-3  # straight up the stem to J1: no side wall
         dead = np.flatnonzero(~tr["alive"][e])
         assert len(dead) == 0 or dead[0] > wall  # no bump before J1's front wall is in reach
+
+
+def test_make_world_warns_when_jax_runs_without_rfvjax_settings(monkeypatch):
+    import warnings
+
+    from rfvjax import xla
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # conftest configured jax: no warning
+        sim.make_world(FAMILY[:1])
+    monkeypatch.setattr(xla, "_LATE", True)  # as if configure() had come after jax started
+    with pytest.warns(UserWarning, match=r"rfvjax\.xla\.configure\(\)"):
+        sim.make_world(FAMILY[:1])

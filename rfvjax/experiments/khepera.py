@@ -111,6 +111,12 @@ def _analyse(scs, tr, held_out, light_seen: float = LIGHT_SEEN) -> dict:
             "semantics": semantics(np.concatenate(hs), np.concatenate(flags))}
 
 
+def _noise_kinds(sensor_noise, simulator_noise) -> list[str]:
+    """The noise a protocol evolves under, in words (the console line and the table's labels)."""
+    return ([f"sensor noise {sensor_noise:g}"] if sensor_noise else []) + (
+        ["the simulator's noise"] if simulator_noise else [])
+
+
 def _std(s) -> str:
     # Summaries written before the std was recorded have the variance only.
     return f"{s['std'] if 'std' in s else float(np.sqrt(s['var'])):.4f}"
@@ -149,8 +155,7 @@ def table2(summaries, *, benchmark: bool = False) -> str:
             where = [f"{arena} arena"] if arena else []
             if pr.get("sensor_noise") or pr.get("simulator_noise"):  # evolved under noise
                 redrawn = pr.get("noise") == "redrawn"  # summaries from before redrawn noise: frozen
-                kinds = ([f"sensor noise {pr['sensor_noise']:g}"] if pr.get("sensor_noise") else []) + (
-                    ["the simulator's noise"] if pr.get("simulator_noise") else [])
+                kinds = _noise_kinds(pr.get("sensor_noise"), pr.get("simulator_noise"))
                 where.append(f"evolved under {' and '.join(kinds)}"
                              + (" redrawn every generation; GA figures: best single noisy evaluations"
                                 if redrawn else ""))
@@ -286,8 +291,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     print(f"Khepera light-signal task ({arena} arena): {', '.join(conditions)}; {runs} runs x {generations} "
           f"generations, "
           f"population {pop_size}, {len(train)} scenarios x {steps} steps"
-          + (f", sensor noise {sensor_noise}" if sensor_noise else "")
-          + (", the simulator's noise" if simulator_noise else "") + (f" ({noise})" if noisy else "")
+          + "".join(f", {k}" for k in _noise_kinds(sensor_noise, simulator_noise)) + (f" ({noise})" if noisy else "")
           + f", on {len(jax.devices())} "
           f"{jax.devices()[0].platform} device(s); results go to {out.resolve()}")
     compile_s = compile_clock()
@@ -305,11 +309,12 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         _reevaluate_alone(fitness, best, res, conditions, runs)
     fresh = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM + 1)
     if not noisy and noise_check:
-        _reevaluate_fresh_noise(world, spec, sim.TaskConfig(steps=steps, sensor_noise=noise_check), fresh, best, res,
-                                conditions, runs, field="fitness_under_noise", noise_std=noise_check)
+        check_config = dataclasses.replace(train_config, sensor_noise=noise_check)
+        _reevaluate_fresh_noise(world, spec, check_config, fresh, best, res, conditions, runs,
+                                field="fitness_under_noise", noise_std=noise_check)
     eval_config, eval_key = dataclasses.replace(train_config, steps=eval_steps), None
     if noisy:
-        _reevaluate_noise_free(sim.fitness_fn(world, spec, sim.TaskConfig(steps=steps)), best, res, conditions, runs)
+        _reevaluate_noise_free(sim.fitness_fn(world, spec, train_config.without_noise()), best, res, conditions, runs)
         # Noise the GA never saw: is the best owed to its one frozen realisation? The final
         # evaluation takes fresh noise too, since these controllers are made for noisy readings.
         _reevaluate_fresh_noise(world, spec, train_config, fresh, best, res, conditions, runs)

@@ -42,12 +42,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rfvjax import xla
 from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
 from rfvjax.ordered import first, fmean, fsum, twice
 from rfvjax.tasks.khepera import mjcf, robot
@@ -87,6 +89,10 @@ class TaskConfig:
     @property
     def noisy(self) -> bool:
         return self.sensor_noise > 0 or self.motor_noise > 0 or self.simulator_noise
+
+    def without_noise(self) -> TaskConfig:
+        """The same evaluation with every kind of noise off."""
+        return dataclasses.replace(self, sensor_noise=0.0, motor_noise=0.0, simulator_noise=False)
 
 
 @jax.tree_util.register_static
@@ -157,12 +163,20 @@ def make_world(scenarios, dtype=jnp.float32, **mjcf_kw) -> World:
 
     All scenarios must have the same walls, bounds, robot settings and arrival rule (one model
     serves them all, as in the generated families); lamps are padded with lamps that are off.
+
+    Warns when jax did not start under :func:`rfvjax.xla.configure`'s settings: ``mjx.step``
+    then rounds differently, and a robot's path is chaotic, so a rule file can score far from
+    the figure the commands gave it (up to 0.11 measured on the paper arena's 10 x 200 bests).
     """
     from mujoco import mjx
 
     scenarios = list(scenarios)
     if not scenarios:
         raise ValueError("make_world needs at least one scenario")
+    if not xla.is_deterministic():
+        warnings.warn("jax did not start under rfvjax's XLA settings, so MJX rounds differently and a controller's "
+                      "fitness can differ from the commands' figures (a robot's path is chaotic): call "
+                      "rfvjax.xla.configure() before jax creates any array", stacklevel=2)
     first = scenarios[0]
     for sc in scenarios[1:]:
         if not first.same_walls(sc) or sc.bounds != first.bounds:
