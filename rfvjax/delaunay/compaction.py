@@ -6,7 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["take", "compact_round", "finish_lanes"]
+__all__ = ["take", "compact_round", "finish_lanes", "sized_rounds"]
 
 def take(tree, idx):
     return jax.tree.map(lambda a: a[idx], tree)
@@ -29,3 +29,30 @@ def finish_lanes(tree, todo, M: int, many: int, run):
         return jax.lax.while_loop(lambda t: jnp.any(todo(t)), lambda t: compact_round(t, todo(t), M, run), tree)
 
     return jax.lax.cond(jnp.sum(todo(tree)) > many * M, lambda: run(tree, None), rounds)
+
+
+def sized_rounds(tree, todo, run, caps: tuple, levels: int = 6):
+    """Runs every unfinished lane (``todo(tree)``) to the end in rounds sized to what is left.
+
+    Round r runs the unfinished lanes, gathered, for ``caps[r]`` more steps (``caps[-1]`` for
+    every later round) in a batch of the smallest of B, B/2, ..., B/2^(levels-1) lanes that
+    holds them all: ``run(lanes, idx, cap)``, with ``idx`` None for the whole batch. So a round
+    wastes at most half its batch on finished lanes, however many lanes are left, where fixed
+    stage sizes fit one pivoting rate only. Each lane's result is the same in any round.
+    """
+    B = todo(tree).shape[0]
+    sizes = sorted({max(1, B >> j) for j in range(levels)})
+    cap_of = jnp.asarray(caps, jnp.int32)
+
+    def branch(M):
+        if M == B:  # nothing to gather
+            return lambda t, cap: run(t, None, cap)
+        return lambda t, cap: compact_round(t, todo(t), M, lambda u, idx: run(u, idx, cap))
+
+    def body(carry):
+        t, r = carry
+        j = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), jnp.sum(todo(t), dtype=jnp.int32))
+        t = jax.lax.switch(j, [branch(M) for M in sizes], t, cap_of[jnp.minimum(r, len(caps) - 1)])
+        return t, r + 1
+
+    return jax.lax.while_loop(lambda c: jnp.any(todo(c[0])), body, (tree, jnp.zeros((), jnp.int32)))[0]

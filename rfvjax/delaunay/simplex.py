@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from rfvjax.delaunay.basis import is_basic, lex_argmin, lex_clamp, lex_negative, pivot, refactor
-from rfvjax.delaunay.compaction import compact_round, finish_lanes, take
+from rfvjax.delaunay.compaction import sized_rounds, take
 from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances
 from rfvjax.ordered import matvec, vecmat
 
@@ -136,45 +136,35 @@ def solve_dual(ss: SiteSet, st: LPState, x: jax.Array, max_pivots: int = MAX_DUA
     return _dual_result(ss, _dual_run(ss, _dual_start(ss, st, x), x, max_pivots))
 
 
-def solve_dual_batch(ss: SiteSet, st: LPState, x: jax.Array, first_cap: int = 0,
-                     stages: tuple = ((2, 1), (4, 2), (8, 3), (16, 4)), last: int = 32) -> LPState:
+def solve_dual_batch(ss: SiteSet, st: LPState, x: jax.Array, first_cap: int = 0, caps: tuple = (1, 2, 3, 4),
+                     levels: int = 6) -> LPState:
     """:func:`solve_dual` for a batch (leading axis B of ss, st, x), without lock-step waste.
 
     Under vmap a ``while_loop`` runs until its slowest lane is done: in a closed loop a step
-    needs ~0.7 pivots on average but ~8-12 for the worst of a few thousand lanes, and a pivot
+    needs ~0.6-2 pivots on average but ~10-30 for the worst of a thousand lanes, and a pivot
     costs ~1 us per lane on XLA:CPU. So every lane gets ``first_cap`` pivots (0: just the
-    feasibility test, enough for ~70% of closed-loop steps); then, for each ``(div, cap)`` of
-    ``stages``, the unfinished lanes (gathered first) continue in a batch of ``B // div`` for
-    ``cap`` more pivots; whatever is left is finished ``B // last`` lanes at a time until no
-    lane is left (or all at once when more than four such rounds would be needed). The default
-    stages fit the pivot counts of closed loops with evolved plant controllers (28% of steps
-    pivot, 8% more than twice, 2% more than seven times, 0.5% more than nine): 3.1 us per
-    lane-step there against 5.5 for stages ((2, 1), (4, 2), (16, 4)) and last 64, and 10 for a
-    plain vmap (random controllers).
+    feasibility test); then the unfinished lanes go on in rounds (:func:`sized_rounds`), round r
+    for ``caps[r]`` more pivots (then to the end), gathered into the smallest of B, B/2, ...,
+    B/2^(levels-1) lanes that holds them. The rounds follow the pivoting rate, which varies
+    with the controllers: evolved plain Khepera controllers pivot at 30% of steps (0.6 pivots
+    a step), Table 3's a-priori ones under the simulator's noise at 74% (2.0), because the
+    noise jitters their inputs across the thin simplices over the face that Table 3's sites
+    span. Fixed stages (halving batches of 1, 2, 3, 4 pivots, then everything left at once)
+    fitted the first and cost 2.1x more on the second (``benchmarks/RESULTS.md``).
 
     Every lane's result is :func:`solve_dual`'s for that lane alone, bit for bit (pivot counts
-    included): a stage resumes a lane's solver state exactly (:func:`_dual_run`), so which
-    stage finishes a lane, and hence the batch around it, changes nothing.
+    included): a round resumes a lane's solver state exactly (:func:`_dual_run`), so which
+    round finishes a lane, and hence the batch around it, changes nothing.
     """
-    B = x.shape[0]
 
-    def todo(c):
-        return c.go & (c.st.pivots < MAX_DUAL_PIVOTS)
-
-    def run_for(cap):
-        def run(c, idx):
-            s, q = (ss, x) if idx is None else (take(ss, idx), x[idx])
-            return jax.vmap(_dual_run)(s, c, q, jnp.minimum(c.st.pivots + cap, MAX_DUAL_PIVOTS))
-
-        return run
+    def run(c, idx, cap):
+        s, q = (ss, x) if idx is None else (take(ss, idx), x[idx])
+        return jax.vmap(_dual_run)(s, c, q, jnp.minimum(c.st.pivots + cap, MAX_DUAL_PIVOTS))
 
     c = jax.vmap(_dual_start)(ss, st, x)
-    c = run_for(first_cap)(c, None)
-    for div, cap in stages:
-        c = compact_round(c, todo(c), max(1, B // div), run_for(cap))
-    # Wild batches (diverging loops, random initial populations) can leave far more than
-    # B // last lanes: beyond four rounds' worth, all go at once.
-    c = finish_lanes(c, todo, max(1, B // last), 4, run_for(MAX_DUAL_PIVOTS))
+    c = run(c, None, first_cap)
+    c = sized_rounds(c, lambda c: c.go & (c.st.pivots < MAX_DUAL_PIVOTS), run, tuple(caps) + (MAX_DUAL_PIVOTS,),
+                     levels)
     return jax.vmap(_dual_result)(ss, c)
 
 
