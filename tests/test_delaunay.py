@@ -358,6 +358,27 @@ def test_batched_compacted_solve_equals_per_lane_solve(jump):
         assert piv.max() > 10 if jump == 1.0 else (0 < piv.mean() < 1.5)
 
 
+def test_sized_rounds_give_each_lane_its_caps_until_done():
+    """Toy lanes needing w steps each: every lane does exactly w, in as many rounds as the cap
+    schedule says, whichever batch size each round picked (here 32, 16, 8, then 4 of 64 lanes)."""
+    from rfvjax.delaunay.compaction import sized_rounds
+
+    caps = (1, 2, 3, 100)
+    w = np.array([0] * 40 + [1] * 12 + [3] * 6 + [6] * 3 + [40] * 2 + [7], np.int32)  # B = 64
+    np.random.default_rng(0).shuffle(w)
+
+    def run(t, idx, cap):
+        left, done, rounds = t
+        step = jnp.minimum(cap, left)  # a finished lane (left 0) is left as it is
+        return left - step, done + step, rounds + (left > 0)
+
+    t0 = (jnp.asarray(w), jnp.zeros_like(jnp.asarray(w)), jnp.zeros_like(jnp.asarray(w)))
+    left, done, rounds = jax.jit(lambda t: sized_rounds(t, lambda t: t[0] > 0, run, caps))(t0)
+    assert not np.asarray(left).any() and np.array_equal(np.asarray(done), w)
+    need = np.searchsorted(np.cumsum(caps), w)  # rounds until the caps sum to w
+    np.testing.assert_array_equal(np.asarray(rounds), np.where(w > 0, need + 1, 0))
+
+
 # ---------------------------------------------------------------- compilation and API
 @pytest.mark.slow
 def test_no_recompile_with_new_values(caplog):
