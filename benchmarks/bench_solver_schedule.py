@@ -106,7 +106,9 @@ def run(P=50, steps=500, repeats=3, cases=("plain", "apriori"), noises=(False, T
             def fn(pop, key):
                 return sim.evaluate(world, spec, pop, config, key).per_scenario
 
-            exes = {v: compiled(fn, s, pop, key) for v, s in variants.items()}
+            # A new function object per variant: jax caches traces by function, and the solver
+            # is looked up at trace time.
+            exes = {v: compiled(lambda p, k: fn(p, k), s, pop, key) for v, s in variants.items()}
             times, outs = {v: [] for v in variants}, {}
             for _ in range(repeats):  # alternated, so drifts of the machine hit both
                 for v, (exe, _) in exes.items():
