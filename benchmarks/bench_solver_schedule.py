@@ -5,7 +5,10 @@ In a closed loop every robot's membership is a warm dual-simplex solve, batched 
 every pivot, so unfinished lanes are gathered into smaller batches. The workload is one
 fitness evaluation of the Khepera task (P controllers x 4 training scenarios x 500 steps, the
 paper arena) for the GA's own initial populations, plain and seeded with Table 3's a-priori
-rules, noise-free and under the simulator's noise (``TaskConfig(simulator_noise=True)``).
+rules, noise-free and under the simulator's noise (``TaskConfig(simulator_noise=True)``), and,
+with ``--checkpoint``, for populations evolved by ``rfvjax khepera`` (the first ``--runs`` runs'
+populations of a checkpoint, under the noise that run evolved with). Evolved populations are the
+case that matters: their inputs sit on the thin simplices their rules grew, and they pivot more.
 
 * **fixed stages** (the baseline, rfvjax's schedule before this one, kept here): every lane gets
   the feasibility test, then halving batches of B/2, B/4, B/8, B/16 lanes get 1, 2, 3, 4 more
@@ -75,6 +78,32 @@ def population(P, apriori: bool, seed=0):
     return spec, ga.init(jax.random.key(seed), config, ga.default_params(), apriori=seeded).population
 
 
+def evolved_population(path, runs: int):
+    """The populations of the first ``runs`` runs of a ``rfvjax khepera`` checkpoint, stacked
+    into one, and whether that run evolved under the simulator's noise.
+
+    Read as plain arrays (``allow_pickle=False``) and checked against the task's controller
+    shapes, so a wrong file stops with a message instead of a shape error inside jit."""
+    from rfvjax import controller as C
+    from rfvjax.evolution import checkpoint
+    from rfvjax.tasks import khepera as K
+
+    meta = checkpoint.read_meta(path)  # validates format and version
+    task = meta.get("task") or {}
+    spec = K.make_spec()
+    K_, n, m = spec.capacity, spec.n_rule_inputs, spec.n_rule_outputs
+    want = [(K_, n), (K_, m, n + 1), (K_,), (K_,)]
+    with np.load(path, allow_pickle=False) as z:
+        leaves = [z[f"leaf_{i}"] if f"leaf_{i}" in z.files else None for i in range(4)]
+    for i, (a, w) in enumerate(zip(leaves, want)):
+        if a is None or a.ndim != len(w) + 2 or a.shape[2:] != w:
+            raise SystemExit(f"{path}: array {i} is {None if a is None else a.shape}, expected (runs, P) + {w}: "
+                             "not a checkpoint of `rfvjax khepera`'s population")
+    runs = min(runs, leaves[0].shape[0])
+    pop = C.Controller(*(jnp.asarray(a[:runs].reshape((-1,) + a.shape[2:])) for a in leaves))
+    return spec, pop, bool(task.get("simulator_noise", False)), runs
+
+
 def compiled(fn, solver, *args):
     """``fn`` compiled with ``solver`` as the closed loop's batched solve (looked up at trace time)."""
     default = delaunay.solve_dual_batch
@@ -87,7 +116,7 @@ def compiled(fn, solver, *args):
         delaunay.solve_dual_batch = default
 
 
-def run(P=50, steps=500, repeats=3, cases=("plain", "apriori"), noises=(False, True)):
+def run(P=50, steps=500, repeats=3, cases=("plain", "apriori"), noises=(False, True), checkpoints=(), runs=4):
     from rfvjax.tasks import khepera as K
     from rfvjax.tasks.khepera import sim
 
@@ -96,32 +125,40 @@ def run(P=50, steps=500, repeats=3, cases=("plain", "apriori"), noises=(False, T
     variants = {"fixed stages": fixed_stages, "sized rounds": delaunay.solve_dual_batch}
     header = ["population", "noise", "robots", "fixed stages (s)", "sized rounds (s)", "speed-up",
               "compile fixed / sized (s)", "fitness bits equal"]
-    rows = []
+    workloads = [(f"{case} (GA's initial population)", noisy, *population(P, case == "apriori"))
+                 for noisy in noises for case in cases]
+    for path in checkpoints:
+        spec, pop, noisy, n = evolved_population(path, runs)
+        workloads.append((f"evolved: {path} ({n} runs' populations)", noisy, spec, pop))
+    rows, cache = [], {}
     key = jax.random.key(5)
-    for noisy in noises:
-        config = sim.TaskConfig(steps=steps, simulator_noise=noisy)
-        for case in cases:
-            spec, pop = population(P, case == "apriori")
+    for label, noisy, spec, pop in workloads:
+        shape = (noisy, pop.sites.shape)
+        if shape not in cache:  # one compile per noise and population shape
+            config = sim.TaskConfig(steps=steps, simulator_noise=noisy)
 
-            def fn(pop, key):
+            def fn(pop, key, config=config):
                 return sim.evaluate(world, spec, pop, config, key).per_scenario
 
+            print(f"compiling {len(variants)} variants for {pop.sites.shape[0]} controllers, noise "
+                  f"{'on' if noisy else 'off'}...", flush=True)
             # A new function object per variant: jax caches traces by function, and the solver
             # is looked up at trace time.
-            exes = {v: compiled(lambda p, k: fn(p, k), s, pop, key) for v, s in variants.items()}
-            times, outs = {v: [] for v in variants}, {}
-            for _ in range(repeats):  # alternated, so drifts of the machine hit both
-                for v, (exe, _) in exes.items():
-                    t0 = time.perf_counter()
-                    outs[v] = np.asarray(exe(pop, key))
-                    times[v].append(time.perf_counter() - t0)
-            a, b = (float(np.median(times[v])) for v in variants)
-            rows.append([f"{case} (GA's initial population)", "the simulator's" if noisy else "none", P * E,
-                         f"{a:.2f}", f"{b:.2f}", f"{a / b:.2f}x",
-                         " / ".join(f"{exes[v][1]:.0f}" for v in variants),
-                         str(np.array_equal(outs["fixed stages"], outs["sized rounds"]))])
-            print(" | ".join(map(str, rows[-1])), flush=True)
-    return header, rows, {"P": P, "steps": steps, "repeats": repeats}
+            cache[shape] = {v: compiled(lambda p, k: fn(p, k), s, pop, key) for v, s in variants.items()}
+        exes = cache[shape]
+        times, outs = {v: [] for v in variants}, {}
+        for _ in range(repeats):  # alternated, so drifts of the machine hit both
+            for v, (exe, _) in exes.items():
+                t0 = time.perf_counter()
+                outs[v] = np.asarray(exe(pop, key))
+                times[v].append(time.perf_counter() - t0)
+        a, b = (float(np.median(times[v])) for v in variants)
+        rows.append([label, "the simulator's" if noisy else "none", pop.sites.shape[0] * E,
+                     f"{a:.2f}", f"{b:.2f}", f"{a / b:.2f}x",
+                     " / ".join(f"{exes[v][1]:.0f}" for v in variants),
+                     str(np.array_equal(outs["fixed stages"], outs["sized rounds"]))])
+        print(" | ".join(map(str, rows[-1])), flush=True)
+    return header, rows, {"P": P, "steps": steps, "repeats": repeats, "checkpoint runs": runs}
 
 
 def main():
@@ -129,9 +166,16 @@ def main():
     ap.add_argument("--pop-size", type=int, default=50)
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--checkpoint", nargs="*", default=[], metavar="NPZ",
+                    help="also time the populations of these `rfvjax khepera` checkpoints")
+    ap.add_argument("--runs", type=int, default=4, help="runs' populations taken from each checkpoint")
+    ap.add_argument("--initial", choices=("both", "none"), default="both",
+                    help="time the GA's initial populations too (both noises, plain and a-priori)")
     ap.add_argument("--no-record", action="store_true")
     a = ap.parse_args()
-    header, rows, meta = run(P=a.pop_size, steps=a.steps, repeats=a.repeats)
+    cases = ("plain", "apriori") if a.initial == "both" else ()
+    header, rows, meta = run(P=a.pop_size, steps=a.steps, repeats=a.repeats, cases=cases,
+                             checkpoints=a.checkpoint, runs=a.runs)
     report("Batched warm solve: sized rounds against fixed stages (Khepera evaluation)", table(header, rows), meta,
            save=not a.no_record)
 
