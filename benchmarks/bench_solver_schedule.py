@@ -90,7 +90,9 @@ def evolved_population(path, runs: int):
 
     meta = checkpoint.read_meta(path)  # validates format and version
     task = meta.get("task") or {}
-    spec = K.make_spec()
+    # The run's own membership rule (part of what its controllers compute); files written before
+    # the rule was recorded used the legacy one, as resuming assumes.
+    spec = K.make_spec(out_of_hull=meta.get("out_of_hull", delaunay.LEGACY_OUT_OF_HULL))
     K_, n, m = spec.capacity, spec.n_rule_inputs, spec.n_rule_outputs
     want = [(K_, n), (K_, m, n + 1), (K_,), (K_,)]
     with np.load(path, allow_pickle=False) as z:
@@ -133,8 +135,8 @@ def run(P=50, steps=500, repeats=3, cases=("plain", "apriori"), noises=(False, T
     rows, cache = [], {}
     key = jax.random.key(5)
     for label, noisy, spec, pop in workloads:
-        shape = (noisy, pop.sites.shape)
-        if shape not in cache:  # one compile per noise and population shape
+        shape = (noisy, spec, pop.sites.shape)
+        if shape not in cache:  # one compile per noise, controller spec and population shape
             config = sim.TaskConfig(steps=steps, simulator_noise=noisy)
 
             def fn(pop, key, config=config):
@@ -169,11 +171,11 @@ def main():
     ap.add_argument("--checkpoint", nargs="*", default=[], metavar="NPZ",
                     help="also time the populations of these `rfvjax khepera` checkpoints")
     ap.add_argument("--runs", type=int, default=4, help="runs' populations taken from each checkpoint")
-    ap.add_argument("--initial", choices=("both", "none"), default="both",
-                    help="time the GA's initial populations too (both noises, plain and a-priori)")
+    ap.add_argument("--no-initial", action="store_true",
+                    help="skip the GA's initial populations (both noises, plain and a-priori)")
     ap.add_argument("--no-record", action="store_true")
     a = ap.parse_args()
-    cases = ("plain", "apriori") if a.initial == "both" else ()
+    cases = () if a.no_initial else ("plain", "apriori")
     header, rows, meta = run(P=a.pop_size, steps=a.steps, repeats=a.repeats, cases=cases,
                              checkpoints=a.checkpoint, runs=a.runs)
     report("Batched warm solve: sized rounds against fixed stages (Khepera evaluation)", table(header, rows), meta,
