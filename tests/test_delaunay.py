@@ -331,6 +331,34 @@ def test_warm_start_equals_cold_start():
     assert float(np.mean(info.pivots)) < 1.0  # the point of warm starts
 
 
+@pytest.mark.parametrize("rule", delaunay.OUT_OF_HULL)
+def test_a_dual_solve_ending_on_a_non_delaunay_simplex_is_not_converged(rule):
+    """Primal feasible is not optimal. Rounding at the ratio test's tolerances can walk a long
+    dual path onto a simplex that contains x but is not Delaunay's (seen from anchors with
+    several virtual vertices: memberships off by 0.47, reported converged). Here a start whose
+    prices are already wrong (the other diagonal of a convex quadrilateral) takes one pivot onto
+    such a simplex: the solve must say so, and recover() must then give scipy's memberships."""
+    from scipy.spatial import Delaunay
+
+    sites = np.array([[0.2, 0.3], [0.8, 0.2], [0.9, 0.7], [0.3, 0.9]])  # convex, in general position
+    delaunay_triangles = {frozenset(t) for t in Delaunay(sites).simplices}
+    flipped = [t for t in itertools.combinations(range(4), 3) if frozenset(t) not in delaunay_triangles]
+    assert len(flipped) == 2  # the other diagonal's two triangles
+    s, a = _padded(sites, 6)
+    ss = delaunay.build(jnp.asarray(s, jnp.float32), jnp.asarray(a), rule)
+    oracle = (lambda p, q: scipy_membership(p, q)[0]) if rule == "least-virtual" else scipy_large_simplex_membership
+    for start_t, query_t in (flipped, flipped[::-1]):
+        x = jnp.asarray(sites[list(query_t)].mean(0), jnp.float32)  # inside the other flipped triangle
+        st = delaunay.solve_dual(ss, delaunay.refactor(ss, jnp.asarray(start_t, jnp.int32), x), x)
+        assert int(st.pivots) >= 1 and set(np.asarray(st.basis).tolist()) == set(query_t)
+        assert bool(jnp.all(st.xB >= -1e-6))  # primal feasible: the dual simplex stops there
+        assert not bool(st.converged)
+        fixed = delaunay.recover(ss, st, x)
+        assert bool(fixed.converged)
+        mu = np.asarray(delaunay.weights(ss, fixed, x))
+        np.testing.assert_allclose(mu[:4], oracle(sites, np.asarray(x, np.float64)[None])[0], atol=2e-5)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("jump", [0.05, 1.0], ids=["small-steps", "far-jumps"])
 def test_batched_compacted_solve_equals_per_lane_solve(jump):

@@ -70,7 +70,19 @@ def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200, enabled=True)
 
 
 class _DualCarry(NamedTuple):
-    """Everything the dual simplex loop carries: a stopped solve resumes exactly where it was."""
+    """Everything the dual simplex loop carries: a stopped solve resumes exactly where it was.
+
+    ``st.converged`` carries, during the loop, whether the prices are still lexicographically
+    non-negative after the last pivot (no extra leaf: the batched solver gathers and scatters
+    every leaf in each round). The dual simplex keeps them so only up to the tolerances of its
+    ratio test (a price within a level's tolerance of 0 counts as 0 there), so a long path,
+    e.g. many pivots from a basis with several virtual vertices under "least-virtual", can end
+    primal feasible on a simplex that is not Delaunay's: a lifted price of -16, memberships off
+    by up to 0.47, once reported converged (benchmarks/RESULTS.md). Such a lane is now
+    unconverged, and recover() solves it cold. Tested after each pivot only (prices are exact
+    there, see basis.pivot): a lane that does not pivot keeps its start's prices, dual feasible
+    by the solver's precondition, so the common closed-loop step (no pivot) does not pay for it.
+    """
 
     st: LPState
     degen: jax.Array  # () int32 consecutive non-improving pivots
@@ -86,7 +98,7 @@ def _dual_leaving(st: LPState, bland, feas_tol):
 
 def _dual_start(ss: SiteSet, st: LPState, x: jax.Array) -> _DualCarry:
     feas_tol = tolerances(ss.A.dtype)[0]
-    st = st._replace(xB=matvec(st.Binv, rhs(x)), pivots=jnp.zeros((), jnp.int32))
+    st = st._replace(xB=matvec(st.Binv, rhs(x)), pivots=jnp.zeros((), jnp.int32), converged=jnp.ones((), bool))
     no = jnp.zeros((), bool)
     return _DualCarry(st, jnp.zeros((), jnp.int32), no, _dual_leaving(st, no, feas_tol)[1])
 
@@ -115,6 +127,8 @@ def _dual_run(ss: SiteSet, c: _DualCarry, x: jax.Array, limit) -> _DualCarry:
         ok = jnp.any(elig)  # always true for x in the cube: virtual vertices keep it feasible
         col = matvec(st.Binv, ss.A[:, q])
         new = pivot(ss, st, r, q, col, b)
+        # Basic columns need no mask: their prices are pinned to exactly 0 (basis.clean_prices).
+        new = new._replace(converged=~jnp.any(lex_negative(new.D, ss.allowed, tols)[-1]))
         st = jax.tree.map(lambda a, o: jnp.where(ok, a, o), new, st)
         flat = jnp.all(ratios[:, q] <= jnp.asarray(tols, ratios.dtype))
         degen = jnp.where(flat, degen + 1, 0)
@@ -125,10 +139,11 @@ def _dual_run(ss: SiteSet, c: _DualCarry, x: jax.Array, limit) -> _DualCarry:
 
 
 def _dual_result(ss: SiteSet, c: _DualCarry) -> LPState:
-    # Converged means primal feasible: a lane can also stop because no column may enter, which
-    # exact arithmetic rules out but rounding on flat site sets does not.
+    # Converged means optimal: primal feasible (a lane can also stop because no column may
+    # enter, which exact arithmetic rules out but rounding on flat site sets does not) and still
+    # dual feasible (see _DualCarry).
     feas_tol = tolerances(ss.A.dtype)[0]
-    return c.st._replace(converged=~c.go & jnp.all(c.st.xB >= -feas_tol))
+    return c.st._replace(converged=~c.go & jnp.all(c.st.xB >= -feas_tol) & c.st.converged)
 
 
 def solve_dual(ss: SiteSet, st: LPState, x: jax.Array, max_pivots: int = MAX_DUAL_PIVOTS) -> LPState:
