@@ -54,7 +54,9 @@ sites are active:
   for every query of the same site set. Batched cold queries start a dual simplex from the basis
   of the nearest *anchor* (one per site), pivoting cheaply on a tableau and then re-pricing the
   final basis exactly to verify it (:func:`solve_from_anchors`); rollouts start from the
-  previous step's basis (:func:`solve_dual`), which typically needs no pivot at all.
+  previous step's basis (:func:`solve_dual`), which typically needs no pivot at all. A solve
+  is *converged* only when its basis is both primal and dual feasible: the dual simplex keeps
+  dual feasibility only up to its tolerances, and a lane that lost it is solved cold instead.
 
 * A query's result does not depend on the batch it is solved in, bit for bit: sums and small
   products add in a fixed order (:mod:`rfvjax.ordered`), a lone query is solved as two, and the
