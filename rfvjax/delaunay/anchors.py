@@ -8,7 +8,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from rfvjax.delaunay.basis import clean_prices, inverse, is_basic, lex_argmin, lex_clamp, lex_negative, refactor
+from rfvjax.delaunay.basis import clean_prices, dual_feasible, inverse, is_basic, lex_argmin, lex_clamp, refactor
 from rfvjax.delaunay.compaction import finish_lanes
 from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances
 from rfvjax.delaunay.simplex import recover, recover_batch, solve_dual, solve_primal
@@ -112,7 +112,6 @@ def _tableau_run(ss: SiteSet, tab: _Tableau, cap: int) -> _Tableau:
 
 def _tableau_finish(ss: SiteSet, tab: _Tableau, start: LPState, x) -> LPState:
     """Re-prices the tableau's basis exactly; lanes that are not optimal are redone carefully."""
-    N = ss.A.shape[1]
     m = tab.basis.shape[0]
     feas_tol, _, tols = tolerances(ss.A.dtype)
     b = rhs(x)
@@ -121,7 +120,7 @@ def _tableau_finish(ss: SiteSet, tab: _Tableau, start: LPState, x) -> LPState:
     Binv = matmul(Binv, 2.0 * jnp.eye(m, dtype=B.dtype) - matmul(B, Binv))
     D = clean_prices(ss, tab.basis, ss.C - matmul(matmul(ss.C[:, tab.basis], Binv), ss.A))
     xB = matvec(Binv, b)
-    dual_ok = ~jnp.any(lex_negative(D, ss.allowed & ~is_basic(tab.basis, N), tols)[-1])
+    dual_ok = dual_feasible(ss, D, tols)
     optimal = jnp.all(xB >= -feas_tol) & dual_ok & (tab.pivots < MAX_DUAL_PIVOTS)
     fast = LPState(tab.basis, Binv, xB, D, jnp.ones((), bool), tab.pivots)
     retry = jax.tree.map(lambda f, a: jnp.where(optimal, f, a), fast, start)

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 from rfvjax.delaunay.lp import LPState, SiteSet, rhs
 from rfvjax.ordered import matmul, matvec
 
-__all__ = ["inverse", "refactor", "pivot", "clean_prices", "is_basic", "lex_argmin", "lex_negative", "lex_clamp"]
+__all__ = ["inverse", "refactor", "pivot", "clean_prices", "is_basic", "lex_argmin", "lex_negative", "lex_clamp",
+           "dual_feasible"]
 
 # Small products as fixed-order multiply-and-add (rfvjax.ordered): under vmap XLA:CPU turns
 # jnp.dot on 7x7 blocks into batched GEMM calls with a large fixed cost each, and a reduction's
@@ -103,6 +104,12 @@ def lex_negative(D, mask, tols):
         tie = tie & (jnp.abs(D[lvl]) <= tols[lvl])
         by_level.append(neg)
     return by_level
+
+
+def dual_feasible(ss: SiteSet, D, tols):
+    """Whether prices ``D`` from :func:`clean_prices` are lexicographically non-negative on every
+    column that may enter. Basic columns need no mask: their prices are pinned to exactly 0."""
+    return ~jnp.any(lex_negative(D, ss.allowed, tols)[-1])
 
 
 def lex_clamp(D, tols):

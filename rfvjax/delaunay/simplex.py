@@ -8,7 +8,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from rfvjax.delaunay.basis import is_basic, lex_argmin, lex_clamp, lex_negative, pivot, refactor
+from rfvjax.delaunay.basis import dual_feasible, is_basic, lex_argmin, lex_clamp, lex_negative, pivot, refactor
 from rfvjax.delaunay.compaction import sized_rounds, take
 from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances
 from rfvjax.ordered import matvec, vecmat
@@ -127,8 +127,7 @@ def _dual_run(ss: SiteSet, c: _DualCarry, x: jax.Array, limit) -> _DualCarry:
         ok = jnp.any(elig)  # always true for x in the cube: virtual vertices keep it feasible
         col = matvec(st.Binv, ss.A[:, q])
         new = pivot(ss, st, r, q, col, b)
-        # Basic columns need no mask: their prices are pinned to exactly 0 (basis.clean_prices).
-        new = new._replace(converged=~jnp.any(lex_negative(new.D, ss.allowed, tols)[-1]))
+        new = new._replace(converged=dual_feasible(ss, new.D, tols))
         st = jax.tree.map(lambda a, o: jnp.where(ok, a, o), new, st)
         flat = jnp.all(ratios[:, q] <= jnp.asarray(tols, ratios.dtype))
         degen = jnp.where(flat, degen + 1, 0)
