@@ -462,8 +462,10 @@ def fitness_bound(scenarios, steps: int = 500) -> np.ndarray:
     robot can drive (its arena's full speed, one control period per step) from the start's
     distance, never below 0. A real robot cannot do better: d is measured through the corridors,
     so it shrinks by at most one step's travel per step (on the raster, whose corridors run along
-    its axes). Without arrival (the H-tree), d then stays 0 and each step earns 1, which over-credits
-    a dead end: there a robot cannot drive on at full speed without leaving the target. With
+    its axes). Without arrival (the H-tree), d then stays 0 and each step earns 1. That over-credits
+    the steps after arrival, but by less than it seems: a robot cannot drive on at full speed at
+    the dead-end target, yet it can shuttle along the target's corridor, and a planned run doing
+    so scores 0.61 of this bound's 0.83 (:mod:`.planned`, which measures what an arena allows). With
     arrival (``target_radius`` > 0) it credits only what the protocol allows: the earliest step
     at which the robot can be within the radius (the route less the largest geodesic distance of
     a point within the radius of the target) and 1 for that step and each one left.

@@ -1,0 +1,61 @@
+"""Planned runs (a driver that reads its pose): the fitness each arena really allows, checked
+against the upper bound it must stay below and the controllers it must beat.
+
+Two compilations (the H-tree's eight scenarios, the paper arena's eight), both in the slow tier.
+"""
+
+import numpy as np
+import pytest
+
+from conftest import khepera_family
+from rfvjax.tasks.khepera import paper_arena, planned, sim, turns
+
+CFG = sim.TaskConfig(steps=500)
+
+
+def test_route_and_shuttle_waypoints():
+    sc = khepera_family(["LLR"])[0]  # target (-1.08, -0.6), last intersection (-0.72, -0.6)
+    w = planned.route_and_shuttle(sc, near=-0.01, far=0.7, legs=3)
+    np.testing.assert_allclose(w[:3], sc.intersections)
+    np.testing.assert_allclose(w[3:], [[-1.09, -0.6], [-0.38, -0.6], [-1.09, -0.6], [-0.38, -0.6]], atol=1e-12)
+    np.testing.assert_allclose(planned.route_and_shuttle(sc, legs=0)[-1], sc.target)
+    with pytest.raises(ValueError, match="legs"):
+        planned.route_and_shuttle(sc, legs=-1)
+
+
+def _run(scenarios, legs):
+    w = np.stack([planned.route_and_shuttle(sc, legs=legs) for sc in scenarios])
+    fit, bumped, traj = planned.run_waypoints_jit(sim.make_world(scenarios), w, CFG)
+    return np.asarray(fit), np.asarray(bumped), np.asarray(traj["pose"])
+
+
+@pytest.mark.slow
+def test_htree_planned_shuttle_is_below_the_bound_and_far_above_the_controllers():
+    fam = khepera_family()
+    fit, bumped, poses = _run(fam, legs=24)
+    assert not bumped.any()
+    for e, sc in enumerate(fam):
+        assert turns.turns_taken(sc, poses[e, :, :2]) == list(sc.turns), sc.name
+    # After arrival it drives back along the target's corridor past the last intersection,
+    # turning on the spot at each end: the trial goes on, and that earns more than staying.
+    for e, sc in enumerate(fam):
+        along = np.linalg.norm(poses[e, :, :2] - sc.target, axis=-1)
+        assert along.max() > 0.65 and (along[300:] < 0.05).any(), sc.name
+    assert (fit <= sim.fitness_bound(fam, 500)).all()  # the bound holds
+    # What the simulation allows is far above the hand-written memory controller (0.42-0.45,
+    # test_khepera_sim) and the best evolved controller (0.39): 0.61 of a bound of 0.83.
+    assert (fit > 0.6).all()
+
+
+@pytest.mark.slow
+def test_paper_arena_planned_route_is_between_the_memory_controller_and_the_bound():
+    fam = paper_arena.family()
+    fit, bumped, poses = _run(fam, legs=0)
+    assert not bumped.any()
+    for e, sc in enumerate(fam):
+        assert turns.turns_taken(sc, poses[e, :, :2]) == list(sc.turns), sc.name
+    bound = sim.fitness_bound(fam, 500)
+    # The bound is within 0.04 of what a planned route reaches (0.914 of 0.949), and the route
+    # beats the hand-written memory controller (0.893, test_khepera_sim).
+    assert (fit <= bound).all() and (bound - fit < 0.04).all()
+    assert fit.mean() > 0.91
