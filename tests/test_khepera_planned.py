@@ -21,6 +21,8 @@ def test_route_and_shuttle_waypoints():
     np.testing.assert_allclose(planned.route_and_shuttle(sc, legs=0)[-1], sc.target)
     with pytest.raises(ValueError, match="legs"):
         planned.route_and_shuttle(sc, legs=-1)
+    with pytest.raises(ValueError, match=r"\(E, P, 2\)"):  # one scenario's waypoints for a two-scenario world
+        planned.run_waypoints(sim.make_world(khepera_family(["LLR", "LRL"])), w[None])
 
 
 def _run(scenarios, legs):

@@ -66,6 +66,9 @@ def run_waypoints(world: World, waypoints, config: TaskConfig = _CFG, key=None):
     reached it.
     """
     E = world.start.shape[0]
+    shape = jnp.shape(waypoints)
+    if len(shape) != 3 or shape[0] != E or shape[2] != 2 or shape[1] < 1:
+        raise ValueError(f"waypoints must be (E, P, 2) with E = {E} scenarios and P >= 1, got {shape}")
     speed = world.settings.robot.max_speed * mjcf.CONTROL_PERIOD  # m per step at full speed
     rate = 2.0 * speed / robot.WHEEL_BASE  # heading change per step, on the spot at full speed
     sid = jnp.arange(E, dtype=jnp.int32)
