@@ -25,6 +25,27 @@ def test_route_and_shuttle_waypoints():
         planned.run_waypoints(sim.make_world(khepera_family(["LLR", "LRL"])), w[None])
 
 
+def test_driver_moves_as_the_deadbeat_physics_says_and_stops_at_its_last_waypoint():
+    fam = khepera_family(["LLR", "LRL"])  # start (0, -0.6) heading up the stem
+    world = sim.make_world(fam)
+    ahead, start = [0.0, -0.56], [0.0, -0.6]  # 4 cm ahead: five full-speed steps of 8 mm
+    w = np.array([[ahead, start], [ahead, ahead]])  # then back (a half turn on the spot) / stop there
+    _, bumped, traj = planned.run_waypoints_jit(world, w, sim.TaskConfig(steps=12))
+    pose, motors, wp = (np.asarray(traj[k]) for k in ("pose", "motors", "waypoint"))
+    assert not np.asarray(bumped).any()
+    rate = 2 * 0.008 / 0.053  # rad per step on the spot at full wheel speed
+    for e in range(2):
+        np.testing.assert_allclose(np.diff(pose[e, :6, 1]), 0.008, atol=2e-6)  # full speed, straight
+        np.testing.assert_allclose(pose[e, :6, [0, 2]], [[0.0] * 6, [np.pi / 2] * 6], atol=2e-6)
+        assert list(wp[e, :6]) == [0, 0, 0, 0, 0, 1]  # reached at the fifth step's end
+    # Scenario 0 turns on the spot towards the waypoint behind it, one step's full turn at a time.
+    np.testing.assert_allclose(np.abs(np.diff(pose[0, 5:, 2])), rate, atol=2e-5)
+    np.testing.assert_allclose(pose[0, 5:, :2], pose[0, 5:6, :2].repeat(7, 0), atol=2e-6)
+    # Scenario 1's last waypoint is where it is: it stops (no spin on a zero-length gap).
+    assert (motors[1, 5:] == 0).all()
+    np.testing.assert_allclose(pose[1, 5:], pose[1, 5:6].repeat(7, 0), atol=1e-7)
+
+
 def _run(scenarios, legs):
     w = np.stack([planned.route_and_shuttle(sc, legs=legs) for sc in scenarios])
     fit, bumped, traj = planned.run_waypoints_jit(sim.make_world(scenarios), w, CFG)
@@ -38,14 +59,19 @@ def test_htree_planned_shuttle_is_below_the_bound_and_far_above_the_controllers(
     assert not bumped.any()
     for e, sc in enumerate(fam):
         assert turns.turns_taken(sc, poses[e, :, :2]) == list(sc.turns), sc.name
-    # After arrival it drives back along the target's corridor past the last intersection,
-    # turning on the spot at each end: the trial goes on, and that earns more than staying.
+    # After arrival it drives back along the target's corridor past the last intersection (0.36
+    # m from the target), turns on the spot 0.7 m out and heads back: the trial goes on, and
+    # that earns more than staying.
     for e, sc in enumerate(fam):
         along = np.linalg.norm(poses[e, :, :2] - sc.target, axis=-1)
-        assert along.max() > 0.65 and (along[300:] < 0.05).any(), sc.name
+        arrival = int(np.argmax(along < 0.02))
+        assert 0 < arrival < 350, sc.name
+        far = along[arrival:].max()
+        assert far > np.linalg.norm(np.subtract(sc.intersections[-1], sc.target)) + 0.3, sc.name
+        assert along[-1] < far - 0.3, sc.name
     assert (fit <= sim.fitness_bound(fam, 500)).all()  # the bound holds
-    # What the simulation allows is far above the hand-written memory controller (0.42-0.45,
-    # test_khepera_sim) and the best evolved controller (0.39): 0.61 of a bound of 0.83.
+    # What the simulation allows is far above the hand-written memory controller (0.42-0.45 on
+    # these scenarios) and the best evolved controller (0.39): 0.61, against a bound of 0.83.
     assert (fit > 0.6).all()
 
 
@@ -57,7 +83,7 @@ def test_paper_arena_planned_route_is_between_the_memory_controller_and_the_boun
     for e, sc in enumerate(fam):
         assert turns.turns_taken(sc, poses[e, :, :2]) == list(sc.turns), sc.name
     bound = sim.fitness_bound(fam, 500)
-    # The bound is within 0.04 of what a planned route reaches (0.914 of 0.949), and the route
-    # beats the hand-written memory controller (0.893, test_khepera_sim).
+    # The bound is within 0.04 of what a planned route reaches (0.914 against 0.949), and the
+    # route beats the hand-written memory controller (0.893, test_khepera_sim).
     assert (fit <= bound).all() and (bound - fit < 0.04).all()
     assert fit.mean() > 0.91

@@ -11,8 +11,8 @@ The driver is not a controller of the task: it knows its scenario's route and re
 where an RFV controller reads five sensor values. Each step it turns towards the next waypoint
 as far as one step allows and puts the rest of the wheel speed into moving forward
 (``t = clip(e / rate, -1, 1)``, ``forward = 1 - |t|``, the largest mean speed that keeps both
-wheels in [-1, 1]); it turns on the spot when the heading error is larger than ``SPIN``, and
-slows so as not to pass a waypoint within one step.
+wheels in [-1, 1]): so it turns on the spot while the heading error is at least one step's
+turn, and it slows so as not to pass a waypoint within one step.
 
 :func:`route_and_shuttle` gives the waypoints: the route's intersections, the target, then back
 and forth along the target's corridor. On the H-tree the trial goes on after arrival, and a
@@ -27,12 +27,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.tasks.khepera import mjcf, robot
-from rfvjax.tasks.khepera.sim import TaskConfig, World, _init_env, _loop, _scenario_keys, _typed
+from rfvjax.tasks.khepera.sim import TaskConfig, World, run_driver
 
-__all__ = ["route_and_shuttle", "run_waypoints", "run_waypoints_jit", "SPIN", "REACHED"]
+__all__ = ["route_and_shuttle", "run_waypoints", "run_waypoints_jit", "REACHED"]
 
 _CFG = TaskConfig()
-SPIN = 0.6  # rad: a larger heading error turns on the spot
 REACHED = 0.004  # m: a waypoint this close counts as reached
 
 
@@ -41,7 +40,8 @@ def route_and_shuttle(sc, near: float = -0.01, far: float = 0.7, legs: int = 24)
     the target, then ``legs`` legs between ``far`` and ``near`` m from it along the line from the
     target to the last intersection (the target's corridor; a negative distance lies beyond the
     target, towards the corridor's end wall). Without a shuttle (``legs = 0``) the route ends
-    at the target."""
+    at the target. More legs than a trial can drive are harmless: on the H-tree the 500 steps
+    end during the third (each takes about 100 steps)."""
     if legs < 0:
         raise ValueError(f"legs must be >= 0, got {legs}")
     target = np.asarray(sc.target, float)
@@ -58,12 +58,13 @@ def route_and_shuttle(sc, near: float = -0.01, far: float = 0.7, legs: int = 24)
 
 def run_waypoints(world: World, waypoints, config: TaskConfig = _CFG, key=None):
     """Drives each scenario's robot through its waypoints (E, P, 2) in the closed loop of
-    :mod:`.sim` (same physics, sensors and fitness; jittable with ``config`` static).
+    :mod:`.sim` (:func:`.sim.run_driver`: same physics, sensors and fitness; jittable with
+    ``config`` static). The robot stops at the last waypoint once it has reached it.
 
     Returns (fitness (E,), bumped (E,), trajectory dict of (E, T, ...) arrays read before each
     step, as the fitness reads them: ``pose``, ``motors``, ``alive``, ``d`` (normalised geodesic
-    distance) and ``a`` (largest proximity)). The robot stays at the last waypoint once it has
-    reached it.
+    distance), ``a`` (largest proximity), ``waypoint`` (index of the one it drives to), and
+    ``arrived`` where the arena has arrival).
     """
     E = world.start.shape[0]
     shape = jnp.shape(waypoints)
@@ -71,32 +72,32 @@ def run_waypoints(world: World, waypoints, config: TaskConfig = _CFG, key=None):
         raise ValueError(f"waypoints must be (E, P, 2) with E = {E} scenarios and P >= 1, got {shape}")
     speed = world.settings.robot.max_speed * mjcf.CONTROL_PERIOD  # m per step at full speed
     rate = 2.0 * speed / robot.WHEEL_BASE  # heading change per step, on the spot at full speed
-    sid = jnp.arange(E, dtype=jnp.int32)
-    env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(_typed(key), sid, E))
-    _, advance = _loop(world, config, True)
-    waypoints = jnp.asarray(waypoints, env0.d.qpos.dtype)
-    last = waypoints.shape[1] - 1
+    last = shape[1] - 1
 
-    def one(env, w, path):
+    def drive(env, state):
+        path, w, done = state
         pose = env.d.qpos
+        # The waypoint the last move reached is passed (tested here, before the step, so the
+        # index recorded with a step is the one it drives to).
+        reached = jnp.linalg.norm(path[w] - pose[:2]) < REACHED
+        w = jnp.where(reached, jnp.minimum(w + 1, last), w)
         gap = path[w] - pose[:2]
-        dist = jnp.linalg.norm(gap)
+        done = done | ((w == last) & (jnp.linalg.norm(gap) < REACHED))  # then it stops, not spins on the spot
         err = jnp.arctan2(gap[1], gap[0]) - pose[2]
         err = jnp.arctan2(jnp.sin(err), jnp.cos(err))
+        # As far towards the waypoint as one step turns (on the spot when |err| >= rate), the
+        # rest of the wheel speed forward: the largest mean speed with both wheels in [-1, 1],
+        # and no farther than the waypoint.
         turn = jnp.clip(err / rate, -1.0, 1.0)
-        forward = jnp.where(jnp.abs(err) > SPIN, 0.0, jnp.minimum(1.0 - jnp.abs(turn), dist / speed))
-        a = jnp.max(env.prox)
-        env, rec = advance(env, jnp.stack([forward - turn, forward + turn]))
-        reached = jnp.linalg.norm(path[w] - env.d.qpos[:2]) < REACHED
-        return env, jnp.where(reached, jnp.minimum(w + 1, last), w), rec[:4] + (a,)
+        forward = jnp.minimum(1.0 - jnp.abs(turn), jnp.linalg.norm(gap) / speed)
+        motors = jnp.where(done, 0.0, jnp.stack([forward - turn, forward + turn]))
+        return motors, (path, w, done), (jnp.max(env.prox), w)
 
-    def body(carry, _):
-        env, w, rec = jax.vmap(one)(*carry, waypoints)
-        return (env, w), rec
-
-    (envT, _), recs = jax.lax.scan(body, (env0, jnp.zeros(E, jnp.int32)), None, length=config.steps)
-    traj = dict(zip(("pose", "motors", "alive", "d", "a"), (jnp.moveaxis(r, 0, 1) for r in recs)))
-    return envT.acc / config.steps, ~envT.alive, traj
+    path = jnp.asarray(waypoints, world.start.dtype)
+    state0 = (path, jnp.zeros(E, jnp.int32), jnp.zeros(E, bool))
+    fit, bumped, traj = run_driver(world, drive, state0, config, key, state_per_scenario=True)
+    traj["a"], traj["waypoint"] = traj.pop("extra")
+    return fit, bumped, traj
 
 
 run_waypoints_jit = jax.jit(run_waypoints, static_argnames=("config",))

@@ -57,7 +57,7 @@ from rfvjax.tasks.khepera.geometry import bilinear
 from rfvjax.tasks.khepera.scenario import stack_lamps
 
 __all__ = ["TaskConfig", "Settings", "World", "Env", "make_world", "make_spec", "contact_distances", "evaluate",
-           "fitness_fn", "run_policy", "Evaluation", "evaluate_jit", "run_policy_jit", "fitness_bound",
+           "fitness_fn", "run_policy", "run_driver", "Evaluation", "evaluate_jit", "run_policy_jit", "fitness_bound",
            "simulator_sensor_noise", "simulator_motor_noise"]
 
 
@@ -312,9 +312,6 @@ def _init_env(world: World, config: TaskConfig, sid, key) -> Env:
 def _loop(world: World, config: TaskConfig, record: bool):
     from mujoco import mjx
 
-    def observe(env: Env):
-        return robot.inputs(env.prox, env.lum, jnp)
-
     def advance(env: Env, y):
         key = env.key
         motors = jnp.clip(y, -1.0, 1.0)
@@ -351,7 +348,12 @@ def _loop(world: World, config: TaskConfig, record: bool):
             rec = rec + (arrived,)
         return Env(d, env.sid, alive, acc, prox, lum, key, arrived), rec
 
-    return observe, advance
+    return _observe, advance
+
+
+def _observe(env: Env):
+    """The controller's inputs (5,) [L, C, R, B, G] from what the robot's sensors read."""
+    return robot.inputs(env.prox, env.lum, jnp)
 
 
 def _typed(key):
@@ -464,8 +466,8 @@ def fitness_bound(scenarios, steps: int = 500) -> np.ndarray:
     so it shrinks by at most one step's travel per step (on the raster, whose corridors run along
     its axes). Without arrival (the H-tree), d then stays 0 and each step earns 1. That over-credits
     the steps after arrival, but by less than it seems: a robot cannot drive on at full speed at
-    the dead-end target, yet it can shuttle along the target's corridor, and a planned run doing
-    so scores 0.61 of this bound's 0.83 (:mod:`.planned`, which measures what an arena allows). With
+    the dead-end target, yet it can shuttle along the target's corridor (:mod:`.planned` measures
+    what an arena allows against this bound; the figures are in docs/khepera.md). With
     arrival (``target_radius`` > 0) it credits only what the protocol allows: the earliest step
     at which the robot can be within the radius (the route less the largest geodesic distance of
     a point within the radius of the target) and 1 for that step and each one left.
@@ -500,6 +502,50 @@ def _arrival_geodesic(sc) -> float:
     return float(field[near].max())
 
 
+def run_driver(world: World, drive, state0, config: TaskConfig = TaskConfig(), key=None, *,
+               state_per_scenario: bool = False):
+    """Runs ``drive(env, state) -> (motors (2,), state, extra)`` on every scenario's robot in the
+    closed loop of :func:`evaluate` (same physics, sensors and fitness; jittable with ``drive``,
+    ``config`` and ``state_per_scenario`` static). ``env`` is the robot's :class:`Env` before the
+    step (``env.prox``, ``env.lum``: what its sensors read; ``env.d.qpos``: its pose, for
+    drivers that may read it, :mod:`.planned`); ``extra`` is anything to record per step.
+
+    ``state0`` is shared by all scenarios, or with ``state_per_scenario`` has a leading E axis.
+
+    Returns (fitness (E,), bumped (E,), trajectory dict of (E, T, ...) arrays: ``pose``,
+    ``motors``, ``alive``, ``d`` (each read before the step, as the fitness reads them),
+    ``arrived`` where the arena has arrival, and ``extra``).
+    """
+    E = world.start.shape[0]
+    if E == 1:  # a batch of one robot compiles to other bits: run two (see evaluate)
+        state = twice(state0) if state_per_scenario else state0
+        doubled = world._replace(**twice({f: getattr(world, f) for f in _PER_SCENARIO}))
+        return first(run_driver(doubled, drive, state, config, key, state_per_scenario=state_per_scenario))
+    sid = jnp.arange(E, dtype=jnp.int32)
+    env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(_typed(key), sid, E))
+    _, advance = _loop(world, config, True)
+    state0 = state0 if state_per_scenario else jax.tree.map(lambda a: jnp.broadcast_to(a, (E,) + jnp.shape(a)),
+                                                             state0)
+
+    def one(env, state):
+        y, state, extra = drive(env, state)
+        env, rec = advance(env, y)
+        return env, state, (rec, extra)
+
+    def body(carry, _):
+        env, state = carry
+        env, state, rec = jax.vmap(one)(env, state)
+        return (env, state), rec
+
+    (envT, _), (recs, extra) = jax.lax.scan(body, (env0, state0), None, length=config.steps)
+    pose, motors, alive, dist, *arrived = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs)
+    traj = {"pose": pose, "motors": motors, "alive": alive, "d": dist,
+            "extra": jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), extra)}
+    if arrived:
+        traj["arrived"] = arrived[0]
+    return envT.acc / config.steps, ~envT.alive, traj
+
+
 def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(), key=None, *,
                memory_per_scenario: bool = False):
     """Runs a hand-written ``policy(inputs (5,), memory) -> (motors (2,), memory)`` on every
@@ -510,34 +556,15 @@ def run_policy(world: World, policy, memory0, config: TaskConfig = TaskConfig(),
     Returns (fitness (E,), bumped (E,), trajectory dict of (E, T, ...) arrays: ``pose``,
     ``motors``, ``alive``, ``d``, ``inputs``, ``memory``).
     """
-    E = world.start.shape[0]
-    if E == 1:  # a batch of one robot compiles to other bits: run two (see evaluate)
-        mem = twice(memory0) if memory_per_scenario else memory0
-        doubled = world._replace(**twice({f: getattr(world, f) for f in _PER_SCENARIO}))
-        return first(run_policy(doubled, policy, mem, config, key, memory_per_scenario=memory_per_scenario))
-    sid = jnp.arange(E, dtype=jnp.int32)
-    env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(_typed(key), sid, E))
-    observe, advance = _loop(world, config, True)
-    mem0 = memory0 if memory_per_scenario else jax.tree.map(lambda a: jnp.broadcast_to(a, (E,) + jnp.shape(a)),
-                                                            memory0)
 
-    def one(env, mem):
-        x = observe(env)
+    def drive(env, mem):
+        x = _observe(env)
         y, mem = policy(x, mem)
-        env, rec = advance(env, y)
-        return env, mem, rec + (x, mem)
+        return y, mem, (x, mem)
 
-    def body(carry, _):
-        env, mem = carry
-        env, mem, rec = jax.vmap(one)(env, mem)
-        return (env, mem), rec
-
-    (envT, _), recs = jax.lax.scan(body, (env0, mem0), None, length=config.steps)
-    pose, motors, alive, dist, *arrived, inputs, mem = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), recs)
-    traj = {"pose": pose, "motors": motors, "alive": alive, "d": dist, "inputs": inputs, "memory": mem}
-    if arrived:
-        traj["arrived"] = arrived[0]
-    return envT.acc / config.steps, ~envT.alive, traj
+    fit, bumped, traj = run_driver(world, drive, memory0, config, key, state_per_scenario=memory_per_scenario)
+    traj["inputs"], traj["memory"] = traj.pop("extra")
+    return fit, bumped, traj
 
 
 # Shared compiled entry points: tests, benchmarks and notebooks that call these with the same
