@@ -7,10 +7,9 @@ Two compilations (the H-tree's eight scenarios, the paper arena's eight), both i
 import numpy as np
 import pytest
 
+from benchmarks import khepera_planned
 from conftest import khepera_family
 from rfvjax.tasks.khepera import paper_arena, planned, sim, turns
-
-CFG = sim.TaskConfig(steps=500)
 
 
 def test_route_and_shuttle_waypoints():
@@ -47,15 +46,14 @@ def test_driver_moves_as_the_deadbeat_physics_says_and_stops_at_its_last_waypoin
 
 
 def _run(scenarios, legs):
-    w = np.stack([planned.route_and_shuttle(sc, legs=legs) for sc in scenarios])
-    fit, bumped, traj = planned.run_waypoints_jit(sim.make_world(scenarios), w, CFG)
-    return np.asarray(fit), np.asarray(bumped), np.asarray(traj["pose"])
+    fit, bumped, traj = khepera_planned.planned_run(scenarios, legs)
+    return fit, bumped, traj["pose"], traj
 
 
 @pytest.mark.slow
 def test_htree_planned_shuttle_is_below_the_bound_and_far_above_the_controllers():
     fam = khepera_family()
-    fit, bumped, poses = _run(fam, legs=24)
+    fit, bumped, poses, traj = _run(fam, legs=24)
     assert not bumped.any()
     for e, sc in enumerate(fam):
         assert turns.turns_taken(sc, poses[e, :, :2]) == list(sc.turns), sc.name
@@ -70,6 +68,13 @@ def test_htree_planned_shuttle_is_below_the_bound_and_far_above_the_controllers(
         assert far > np.linalg.norm(np.subtract(sc.intersections[-1], sc.target)) + 0.3, sc.name
         assert along[-1] < far - 0.3, sc.name
     assert (fit <= sim.fitness_bound(fam, 500)).all()  # the bound holds
+    # Where the bound's credit goes (benchmarks/khepera_planned.py): five steps on the spot at each
+    # of the route's three junctions, ten at each end of the shuttle; v (1 - d) well below the
+    # bound; each step after arrival earns more than one before it.
+    b = khepera_planned.breakdown(traj)
+    assert (abs(b["on the spot"] - 36) <= 2).all()
+    assert (b["v(1-d)"] < 0.72).all() and (b["a at full speed"] > 0.1).all()
+    assert (b["term after"] > b["term before"] + 0.1).all()
     # What the simulation allows is far above the hand-written memory controller (0.42-0.45 on
     # these scenarios) and the best evolved controller (0.39): 0.61, against a bound of 0.83.
     assert (fit > 0.6).all()
@@ -78,7 +83,7 @@ def test_htree_planned_shuttle_is_below_the_bound_and_far_above_the_controllers(
 @pytest.mark.slow
 def test_paper_arena_planned_route_is_between_the_memory_controller_and_the_bound():
     fam = paper_arena.family()
-    fit, bumped, poses = _run(fam, legs=0)
+    fit, bumped, poses, _ = _run(fam, legs=0)
     assert not bumped.any()
     for e, sc in enumerate(fam):
         assert turns.turns_taken(sc, poses[e, :, :2]) == list(sc.turns), sc.name
