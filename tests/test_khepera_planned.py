@@ -1,7 +1,8 @@
 """Planned runs (a driver that reads its pose): the fitness each arena really allows, checked
 against the upper bound it must stay below and the controllers it must beat.
 
-Two compilations (the H-tree's eight scenarios, the paper arena's eight), both in the slow tier.
+Three compilations: a 12-step run on two scenarios (fast tier), and the H-tree's and the paper
+arena's eight scenarios (slow tier).
 """
 
 import numpy as np

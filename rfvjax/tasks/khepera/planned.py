@@ -75,6 +75,7 @@ def run_waypoints(world: World, waypoints, config: TaskConfig = _CFG, key=None):
     last = shape[1] - 1
 
     def drive(env, state):
+        # The path rides in the state, one per robot: run_driver runs a lone scenario as two.
         path, w, done = state
         pose = env.d.qpos
         # The waypoint the last move reached is passed (tested here, before the step, so the
@@ -82,19 +83,19 @@ def run_waypoints(world: World, waypoints, config: TaskConfig = _CFG, key=None):
         reached = jnp.linalg.norm(path[w] - pose[:2]) < REACHED
         w = jnp.where(reached, jnp.minimum(w + 1, last), w)
         gap = path[w] - pose[:2]
-        done = done | ((w == last) & (jnp.linalg.norm(gap) < REACHED))  # then it stops, not spins on the spot
+        dist = jnp.linalg.norm(gap)
+        done = done | ((w == last) & (dist < REACHED))  # then it stops, not spins on the spot
         err = jnp.arctan2(gap[1], gap[0]) - pose[2]
         err = jnp.arctan2(jnp.sin(err), jnp.cos(err))
         # As far towards the waypoint as one step turns (on the spot when |err| >= rate), the
         # rest of the wheel speed forward: the largest mean speed with both wheels in [-1, 1],
         # and no farther than the waypoint.
         turn = jnp.clip(err / rate, -1.0, 1.0)
-        forward = jnp.minimum(1.0 - jnp.abs(turn), jnp.linalg.norm(gap) / speed)
+        forward = jnp.minimum(1.0 - jnp.abs(turn), dist / speed)
         motors = jnp.where(done, 0.0, jnp.stack([forward - turn, forward + turn]))
         return motors, (path, w, done), (jnp.max(env.prox), w)
 
-    path = jnp.asarray(waypoints, world.start.dtype)
-    state0 = (path, jnp.zeros(E, jnp.int32), jnp.zeros(E, bool))
+    state0 = (jnp.asarray(waypoints, world.start.dtype), jnp.zeros(E, jnp.int32), jnp.zeros(E, bool))
     fit, bumped, traj = run_driver(world, drive, state0, config, key, state_per_scenario=True)
     traj["a"], traj["waypoint"] = traj.pop("extra")
     return fit, bumped, traj
