@@ -18,6 +18,7 @@ import pytest
 from conftest import khepera_family
 from rfvjax import controller as C
 from rfvjax import delaunay
+from rfvjax.tasks.khepera import bound as bounds
 from rfvjax.tasks.khepera import mjcf, native, policies, robot, sim
 from rfvjax.tasks.khepera import scenario as S
 
@@ -431,7 +432,7 @@ def test_paper_arena_needs_memory_and_reaches_the_papers_figures():
 def test_paper_arena_bound_holds_and_is_near_the_best_controller():
     bound = sim.fitness_bound(PAPER, 500)
     for sc, b in zip(PAPER, bound):  # the same by a plain loop: full speed along the route, then arrival
-        arrive = sim._arrival_geodesic(sc)
+        arrive = bounds._arrival_geodesic(sc)
         assert sc.target_radius <= arrive < sc.target_radius + 0.05
         ref, left = 0.0, sc.path_length
         for _ in range(500):
