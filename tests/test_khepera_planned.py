@@ -10,6 +10,7 @@ import pytest
 
 from benchmarks import khepera_planned
 from conftest import khepera_family
+from rfvjax.tasks.khepera import bound as bounds
 from rfvjax.tasks.khepera import paper_arena, planned, sim, turns
 
 
@@ -68,24 +69,32 @@ def test_htree_planned_shuttle_is_below_the_bound_and_far_above_the_controllers(
         far = along[arrival:].max()
         assert far > np.linalg.norm(np.subtract(sc.intersections[-1], sc.target)) + 0.3, sc.name
         assert along[-1] < far - 0.3, sc.name
-    assert (fit <= sim.fitness_bound(fam, 500)).all()  # the bound holds
+    # The bound holds at every step, not only on the mean (float32 simulation, float64 bound).
+    sb = np.stack([bounds.step_bounds(sc, 500) for sc in fam])
+    assert (khepera_planned.terms(traj) <= sb + 1e-6).all()
+    assert (fit <= sim.fitness_bound(fam, 500)).all()
     # Where the bound's credit goes (benchmarks/khepera_planned.py): five steps on the spot at each
     # of the route's three junctions, ten at each end of the shuttle; v (1 - d) well below the
     # bound; each step after arrival earns more than one before it.
-    b = khepera_planned.breakdown(traj)
+    b = khepera_planned.breakdown(traj, sb)
     assert (abs(b["on the spot"] - 36) <= 2).all()
     assert (b["v(1-d)"] < 0.72).all() and (b["a at full speed"] > 0.1).all()
     assert (b["term after"] > b["term before"] + 0.1).all()
+    # The bound is loosest after arrival (step 299): it credits 0.95 a step there, full speed at
+    # the best place near the target, where the shuttle earns 0.69; before, 0.68-0.70 against 0.56.
+    assert (b["bound after"] - b["term after"] > 0.25).all() and (b["bound before"] - b["term before"] < 0.15).all()
     # What the simulation allows is far above the hand-written memory controller (0.42-0.45 on
-    # these scenarios) and the best evolved controller (0.39): 0.61, against a bound of 0.83.
+    # these scenarios) and the best evolved controller (0.44): 0.61, against a bound of 0.80.
     assert (fit > 0.6).all()
 
 
 @pytest.mark.slow
 def test_paper_arena_planned_route_is_between_the_memory_controller_and_the_bound():
     fam = paper_arena.family()
-    fit, bumped, poses, _ = _run(fam, legs=0)
+    fit, bumped, poses, traj = _run(fam, legs=0)
     assert not bumped.any()
+    sb = np.stack([bounds.step_bounds(sc, 500) for sc in fam])
+    assert (khepera_planned.terms(traj) <= sb + 1e-6).all()  # at every step
     for e, sc in enumerate(fam):
         assert turns.turns_taken(sc, poses[e, :, :2]) == list(sc.turns), sc.name
     bound = sim.fitness_bound(fam, 500)

@@ -123,14 +123,20 @@ def test_memory_is_needed_to_turn_correctly():
 
 
 def test_fitness_bound_is_a_bound_and_is_below_the_papers_best():
-    bound = sim.fitness_bound(FAMILY, 500)
-    # The same bound by a plain loop: full speed along the route, no proximity penalty.
-    for sc, b in zip(FAMILY, bound):
+    route = sim.fitness_bound(FAMILY, 500, proximity=False)
+    # The route bound by a plain loop: full speed along the route, no proximity penalty.
+    for sc, b in zip(FAMILY, route):
         ref, left = 0.0, sc.path_length
         for _ in range(500):
             ref += 1 - min(max(left / sc.max_distance, 0.0), 1.0)
             left -= robot.MAX_SPEED * mjcf.CONTROL_PERIOD
         assert b == pytest.approx(ref / 500, abs=1e-12)
+    # The default also charges the proximity floor: never above the route bound at any step, and
+    # lower on every H-tree scenario, where no place in a corridor reads a = 0 (0.83 -> 0.80).
+    bound = sim.fitness_bound(FAMILY, 500)
+    for sc in FAMILY:
+        assert (bounds.step_bounds(sc, 500) <= bounds.step_bounds(sc, 500, proximity=False) + 1e-12).all()
+    assert (bound < route - 0.02).all() and (bound > route - 0.05).all()
     for mode in ("braitenberg", "light_memory", "memoryless"):
         fit = run(mode)[0]
         assert (fit <= bound).all(), mode
@@ -427,6 +433,28 @@ def test_paper_arena_needs_memory_and_reaches_the_papers_figures():
     assert train["light_memory"] >= 0.8835  # the paper's best with a-priori rules
     assert fit["light_memory"][HELD_IDX].mean() >= 0.8835
     assert train["memoryless"] <= 0.5 and train["wrong_turn"] <= 0.5 and train["braitenberg"] <= 0.5
+
+
+def test_proximity_floor_reads_what_native_mujoco_reads():
+    # The bound's proximity floor against MuJoCo C's own rangefinders: the robot placed at sampled
+    # places with the heading the floor found, in native MuJoCo, clears every wall and reads as
+    # its largest proximity exactly the floor's a_min.
+    sc = FAMILY[0]
+    xy, a_min, heading = bounds.proximity_floor(sc)
+    pick = np.concatenate([np.random.default_rng(0).choice(len(xy), 20, replace=False), np.argsort(a_min)[-4:]])
+    robots = native.NativeRobots([dataclasses.replace(sc, start=np.array([*xy[k], heading[k]])) for k in pick])
+    robots.reset()
+    assert robots.alive.all()
+    np.testing.assert_allclose(robots.prox.max(1), a_min[pick], atol=1e-9)
+    # On the stem's centre line at the start, facing up the corridor, the side sensors read
+    # (1 - 0.032 / 0.05)^2 = 0.13; turned away from the walls the robot reads less, never 0.
+    at = np.argmin(np.linalg.norm(xy - sc.start[:2], axis=1))
+    assert np.linalg.norm(xy[at] - sc.start[:2]) < 1e-9
+    assert 0.08 < a_min[at] < (1 - 0.032 / 0.05) ** 2
+    # The dead-end target is charged too: after the earliest arrival the bound credits the best
+    # trade of d against the walls' readings near it, not 1.
+    steps = bounds.step_bounds(sc, 500)
+    assert 0.9 < steps[-1] < 0.97
 
 
 def test_paper_arena_bound_holds_and_is_near_the_best_controller():

@@ -286,7 +286,6 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     noise_key = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM) if noisy and not redraw else None
     train_config = sim.TaskConfig(steps=steps, sensor_noise=sensor_noise, simulator_noise=bool(simulator_noise))
     fitness = sim.fitness_fn(world, spec, train_config, key=noise_key, redraw=redraw)
-    bound = sim.fitness_bound(train, steps)
     config = GAConfig(spec, pop_size=pop_size, maximize=True, init_rules=(spec.n_rule_inputs + 1, 16))
     print(f"Khepera light-signal task ({arena} arena): {', '.join(conditions)}; {runs} runs x {generations} "
           f"generations, "
@@ -294,6 +293,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
           + "".join(f", {k}" for k in _noise_kinds(sensor_noise, simulator_noise)) + (f" ({noise})" if noisy else "")
           + f", on {len(jax.devices())} "
           f"{jax.devices()[0].platform} device(s); results go to {out.resolve()}")
+    bound = sim.fitness_bound(train, steps)  # after the banner: a few seconds of ray casts
     compile_s = compile_clock()
     # A frozen-noise task records only its level, as it did before redrawn noise existed.
     task = None if not noisy else {**({"sensor_noise": sensor_noise} if sensor_noise else {}),

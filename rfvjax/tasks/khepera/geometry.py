@@ -29,9 +29,11 @@ def segment_distance(p: np.ndarray, walls: np.ndarray) -> np.ndarray:
     return np.linalg.norm(p[..., None, :] - q, axis=-1)
 
 
-def geodesic_field(sc):
+def geodesic_field(sc, fill_unreached: bool = True):
     """(origin (2,), field (H, W), max distance, start reached): the geodesic distance to the
-    target of scenario ``sc`` on a RASTER grid, and whether the start connects to the target."""
+    target of scenario ``sc`` on a RASTER grid, and whether the start connects to the target.
+    Free space that does not connect to the target reads the max distance, or ``inf`` with
+    ``fill_unreached=False`` (to tell the maze from what lies outside it)."""
     from scipy import ndimage
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
@@ -72,7 +74,8 @@ def geodesic_field(sc):
     dmax = float(field[finite].max())
     sj, si = np.round((sc.start[:2] - origin) / RASTER).astype(int)[::-1]
     start_reached = bool(finite[min(max(sj, 0), ny - 1), min(max(si, 0), nx - 1)])
-    field[~finite] = dmax
+    if fill_unreached:
+        field[~finite] = dmax
     return origin, field, dmax, start_reached
 
 

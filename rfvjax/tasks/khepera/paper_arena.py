@@ -48,8 +48,9 @@ stays as a harder variant. Every choice, with its source ("ours" where the sourc
   arena's bounds (:data:`NORMALISER` ``"diagonal"``: the tree's cells plus one cell all round, 2.0 m
   x 1.6 m, 2.56 m), clipped to [0, 1]; the rule was fixed before any evolution. *Source:* ours (the
   paper gives no normaliser).
-* **bound**: :func:`.sim.fitness_bound`: full speed along the geodesic route, a = 0, arrival at the
-  earliest step the route allows, then 1. *Source:* ours.
+* **bound**: :func:`.sim.fitness_bound`: full speed along the geodesic route, the least proximity
+  a place allows (0 on these corridors' centre lines), arrival at the earliest step the route
+  allows, then 1. *Source:* ours.
 
 Measured (native MuJoCo and MJX agree, ``tests/test_khepera_sim.py``): the hand-written memory
 controller turns correctly at every junction of all eight scenarios, arrives after 134-142 steps

@@ -2,7 +2,8 @@
 arena really allows.
 
 :func:`sim.fitness_bound` is an upper bound that no controller can pass, but it can be loose: on
-the H-tree it credits full speed at d = 0 for every step after arrival. A bound informs only
+the H-tree it credits full speed at the best place near the target for every step after
+arrival. A bound informs only
 when it is compared with what the simulation really allows, so this module drives the robot
 along a route it is given (waypoints) in the same MJX closed loop and fitness as the
 controllers: ``fitness(planned run) <= true optimum <= fitness_bound``.
