@@ -47,8 +47,7 @@ PAPER_TABLE2 = {"RFV": {"mean": 0.7728, "best": 0.8723, "var": 0.0686},
                 "RFV + a-priori": {"mean": 0.8510, "best": 0.8835, "var": 0.0255}}
 CONDITIONS = {"plain": "RFV", "apriori": "RFV + a-priori"}
 ARENAS = ("paper", "htree")  # the first is the default
-_BOUND_LABEL = {"paper": "full speed along the route, no proximity penalty, arrival at the earliest step",
-                "htree": "full speed along the route, no proximity penalty"}
+
 FULL = {"runs": 10, "generations": 200}  # the paper's protocol
 REDUCED = {"runs": 2, "generations": 25}  # a few minutes on a laptop
 FIGURE_SCENARIO = "LRR"  # held out; left first, so the signal must be forgotten after the first turn
@@ -63,6 +62,13 @@ FRESH_DRAWS = 8  # fresh noise realisations per best
 NOISE_CHECK = 0.02  # the sensor noise a noise-free run's bests are also scored under (the noisy runs' level)
 NOISE_MODES = ("frozen", "redrawn")
 PICK_CANDIDATES = 5  # redrawn noise: the final population's best by their last noisy fitness, and the best ever
+
+
+def _bound_label(arena: str, proximity: bool) -> str:
+    """What an arena's ``sim.fitness_bound`` credits. Summaries written before the bound charged
+    the proximity floor (no ``proximity`` key) hold the route bound."""
+    walls = "the least proximity a place allows" if proximity else "no proximity penalty"
+    return f"full speed along the route, {walls}" + (", arrival at the earliest step" if arena == "paper" else "")
 
 
 def lamp_flag(light, leaves, threshold: float = LIGHT_SEEN) -> np.ndarray:
@@ -142,13 +148,14 @@ def table2(summaries, *, benchmark: bool = False) -> str:
     header = ["method" if benchmark else "condition", *head, *what, *wall]
     rows = [[f"{k} (paper)", "10 x 200", f"{v['mean']:.4f}", f"{v['best']:.4f}", "", f"{v['var']:.4f}", "", "", ""]
             + [""] * len(wall) for k, v in PAPER_TABLE2.items()]
-    bounds, arenas = set(), set()
+    bounds, arenas, labels = set(), set(), set()
     for s in summaries:
         pr = s["protocol"]
         rxg = f"{pr['runs']} x {pr['generations']}"
         arena = pr.get("arena")  # None: a summary written before the paper arena (the H-tree)
         arenas.add(arena)
         bounds.add(f"{s['fitness_bound']['mean']:.4f}")
+        labels.add(_bound_label(arena or "htree", s["fitness_bound"].get("proximity", False)))
         ours, alone = [], []
         for cond, r in s["conditions"].items():
             f, b = r["fitness"], r["best_controller"]
@@ -189,8 +196,7 @@ def table2(summaries, *, benchmark: bool = False) -> str:
     if benchmark:
         rows.append([f"upper bound on {where} (`sim.fitness_bound`)", "", bound, "", "", "", "", "", "", ""])
     else:
-        label = _BOUND_LABEL["htree"] if arenas <= {None} else "; ".join(_BOUND_LABEL[a or "htree"] for a in sorted(
-            arenas, key=str))
+        label = "; ".join(sorted(labels))
         rows.append([f"upper bound on {where} ({label})", "", bound, bound, "", "", "", "", ""])
     return markdown_table(header, rows, tight_blanks=not benchmark)
 
@@ -371,7 +377,8 @@ def _summary(protocol, res, bound, walls, compile_s) -> dict:
     return {
         "protocol": protocol,
         "conditions": res,
-        "fitness_bound": {"mean": float(bound.mean()), "per_scenario": dict(zip(protocol["train"], bound.tolist()))},
+        "fitness_bound": {"mean": float(bound.mean()), "per_scenario": dict(zip(protocol["train"], bound.tolist())),
+                          "proximity": True},
         "wall_time_s": sum(walls.values()),
         "compile_time_s": compile_s,
         "paper_table2": PAPER_TABLE2,
