@@ -191,7 +191,18 @@ def test_khepera_run_under_frozen_sensor_noise(tmp_path):
     assert "evolved under sensor noise 0.05" in table and "without the noise it evolved under" in table
     assert f"under fresh noise (mean of {khepera.FRESH_DRAWS} draws)" in table
     assert "Mann-Whitney U two-sided p =" in table
+    assert "full speed along the route, the least proximity a place allows, arrival at the earliest step" in table
     assert json.loads((tmp_path / "summary.json").read_text())["comparison"] == s["comparison"]
+    # benchmarks/khepera_stalls.py reads every run's best back through evolve's resume and
+    # replays it noise-free: it scores what the experiment's own noise-free re-evaluation did.
+    from benchmarks import khepera_stalls
+
+    rows = khepera_stalls.main([str(tmp_path), "--no-record"])
+    assert [r[:2] for r in rows] == [[c, str(i)] for c in ("plain", "apriori") for i in range(2)]
+    for cond, run, best, replayed, *_ in rows:
+        c = s["conditions"][cond]
+        assert float(best) == pytest.approx(c["fitness_per_run"][int(run)], abs=1e-4)
+        assert float(replayed) == pytest.approx(c["fitness_noise_free_per_run"][int(run)], abs=1e-4)
     # The noise is part of the task the checkpoints belong to: resuming with another is refused.
     with pytest.raises(ValueError, match="task"):
         khepera.run(tmp_path, sensor_noise=0.0, resume=True, **kw)
