@@ -39,6 +39,8 @@ def read_bests(folder: Path, cond: str, protocol: dict, spec, apriori):
     from rfvjax.evolution import GAConfig, checkpoint, evolve
 
     path = folder / f"checkpoint_{cond}.npz"
+    if not path.exists():  # evolve would start a fresh run instead
+        raise FileNotFoundError(f"{path}: no checkpoint for condition {cond!r} in this folder")
     meta = checkpoint.read_meta(path)
     config = GAConfig(spec, pop_size=protocol["pop_size"], maximize=True, init_rules=tuple(protocol["init_rules"]))
 
@@ -58,7 +60,7 @@ def replay(spec, best, protocol, near: float):
     from rfvjax.tasks.khepera import sim, turns
     from rfvjax.tasks.khepera.maze import family
 
-    scs = family(protocol["train"], arena=protocol["arena"])
+    scs = family(protocol["train"], arena=protocol.get("arena", "htree"))  # no key: before the paper arena
     steps = protocol["steps"]
     best = jax.tree.map(lambda a: jnp.asarray(np.asarray(a)), best)  # gathered: evolve may shard the runs
     ev = sim.evaluate_jit(sim.make_world(scs), spec, best, sim.TaskConfig(steps=steps), None, record=True)
@@ -104,7 +106,13 @@ def main(argv=None) -> list:
     summary = json.loads((args.folder / "summary.json").read_text())
     protocol = summary["protocol"]
     spec = sim.make_spec(capacity=protocol["capacity"], out_of_hull=protocol["out_of_hull"])
-    apriori = rules.load(protocol["apriori_rules"], spec=spec)[1] if "apriori" in summary["conditions"] else None
+    apriori = None
+    if "apriori" in summary["conditions"]:
+        # The recorded path is absolute: a folder moved from another machine uses the shipped file.
+        from rfvjax.tasks.khepera import apriori_path
+
+        recorded = Path(protocol.get("apriori_rules", ""))
+        apriori = rules.load(recorded if recorded.is_file() else apriori_path(), spec=spec)[1]
     header = ["condition", "run", "best", "replayed noise-free", "rules", "first gen past escape",
               "first bump (median step)",
               "turns right", "frozen weight near junction 1", "wheels there (L, R)"]
@@ -119,9 +127,10 @@ def main(argv=None) -> list:
                         str(past[0]) if len(past) else "never", f"{row['bump']:.0f}",
                         f"{row['right']} / {row['turns']}", f"{row['frozen share']:.2f}",
                         f"{row['motors'][0]:.2f}, {row['motors'][1]:.2f}"])
-    where = f"{protocol['arena']} arena, {protocol['runs']} x {protocol['generations']}"
+    where = f"{protocol.get('arena', 'htree')} arena, {protocol['runs']} x {protocol['generations']}"
     report(f"Why Khepera runs stall ({where}; `benchmarks/khepera_stalls.py`)", table(header, out),
-           {"folder": str(args.folder), "arena": protocol["arena"], "escape": args.escape, "near": args.near},
+           {"folder": str(args.folder), "arena": protocol.get("arena", "htree"), "escape": args.escape,
+            "near": args.near},
            save=not args.no_record)
     return out
 

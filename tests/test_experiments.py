@@ -191,7 +191,7 @@ def test_khepera_run_under_frozen_sensor_noise(tmp_path):
     assert "evolved under sensor noise 0.05" in table and "without the noise it evolved under" in table
     assert f"under fresh noise (mean of {khepera.FRESH_DRAWS} draws)" in table
     assert "Mann-Whitney U two-sided p =" in table
-    assert "full speed along the route, the least proximity a place allows, arrival at the earliest step" in table
+    assert "the least proximity a place allows, arrival at the earliest step, noise-free)" in table
     assert json.loads((tmp_path / "summary.json").read_text())["comparison"] == s["comparison"]
     # benchmarks/khepera_stalls.py reads every run's best back through evolve's resume and
     # replays it noise-free: it scores what the experiment's own noise-free re-evaluation did.

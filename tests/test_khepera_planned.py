@@ -80,11 +80,11 @@ def test_htree_planned_shuttle_is_below_the_bound_and_far_above_the_controllers(
     assert (abs(b["on the spot"] - 36) <= 2).all()
     assert (b["v(1-d)"] < 0.72).all() and (b["a at full speed"] > 0.1).all()
     assert (b["term after"] > b["term before"] + 0.1).all()
-    # The bound is loosest after arrival (step 299): it credits 0.95 a step there, full speed at
-    # the best place near the target, where the shuttle earns 0.69; before, 0.68-0.70 against 0.56.
-    assert (b["bound after"] - b["term after"] > 0.25).all() and (b["bound before"] - b["term before"] < 0.15).all()
+    # The bound is loosest after arrival (step 299): it credits 0.97 a step there, full speed at
+    # the best place near the target, where the shuttle earns 0.69; before, 0.69-0.70 against 0.56.
+    assert (b["bound after"] - b["term after"] > 0.25).all() and (b["bound before"] - b["term before"] < 0.16).all()
     # What the simulation allows is far above the hand-written memory controller (0.42-0.45 on
-    # these scenarios) and the best evolved controller (0.44): 0.61, against a bound of 0.80.
+    # these scenarios) and the best evolved controller (0.44): 0.61, against a bound of 0.81.
     assert (fit > 0.6).all()
 
 

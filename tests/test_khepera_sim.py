@@ -132,7 +132,7 @@ def test_fitness_bound_is_a_bound_and_is_below_the_papers_best():
             left -= robot.MAX_SPEED * mjcf.CONTROL_PERIOD
         assert b == pytest.approx(ref / 500, abs=1e-12)
     # The default also charges the proximity floor: never above the route bound at any step, and
-    # lower on every H-tree scenario, where no place in a corridor reads a = 0 (0.83 -> 0.80).
+    # lower on every H-tree scenario, where no place in a corridor reads a = 0 (0.83 -> 0.81).
     bound = sim.fitness_bound(FAMILY, 500)
     for sc in FAMILY:
         assert (bounds.step_bounds(sc, 500) <= bounds.step_bounds(sc, 500, proximity=False) + 1e-12).all()
@@ -454,7 +454,7 @@ def test_proximity_floor_reads_what_native_mujoco_reads():
     # The dead-end target is charged too: after the earliest arrival the bound credits the best
     # trade of d against the walls' readings near it, not 1.
     steps = bounds.step_bounds(sc, 500)
-    assert 0.9 < steps[-1] < 0.97
+    assert 0.9 < steps[-1] < 0.98
 
 
 def test_paper_arena_bound_holds_and_is_near_the_best_controller():

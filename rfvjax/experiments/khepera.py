@@ -155,7 +155,9 @@ def table2(summaries, *, benchmark: bool = False) -> str:
         arena = pr.get("arena")  # None: a summary written before the paper arena (the H-tree)
         arenas.add(arena)
         bounds.add(f"{s['fitness_bound']['mean']:.4f}")
-        labels.add(_bound_label(arena or "htree", s["fitness_bound"].get("proximity", False)))
+        labels.add(_bound_label(arena or "htree", s["fitness_bound"].get("proximity", False))
+                   # The bound is the noise-free task's: noisy readings and moves can pass it.
+                   + (", noise-free" if pr.get("sensor_noise") or pr.get("simulator_noise") else ""))
         ours, alone = [], []
         for cond, r in s["conditions"].items():
             f, b = r["fitness"], r["best_controller"]

@@ -15,10 +15,14 @@ import numpy as np
 from rfvjax.tasks.khepera import mjcf
 from rfvjax.tasks.khepera.geometry import bilinear, geodesic_field
 
-__all__ = ["fitness_bound", "step_bounds", "proximity_floor", "box_distance", "SPACING", "HEADINGS"]
+__all__ = ["fitness_bound", "step_bounds", "proximity_floor", "box_distance", "SPACING", "HEADINGS", "A_MARGIN"]
 
-SPACING = 0.01  # m: the grid of places proximity_floor samples (5 mm moves the H-tree bound by < 0.001)
-HEADINGS = 360  # headings sampled at each place, every degree (finer moves the H-tree bound by < 1e-4)
+SPACING = 0.01  # m: the grid of places proximity_floor samples
+HEADINGS = 576  # headings sampled at each place (every 0.625 degrees; 1152 moves the H-tree bound by 1e-5)
+# Taken off every sampled a_min: between samples a can dip lower (a search on a 1 mm grid with
+# 0.1-degree headings near the H-tree's target found 0.0408 where the samples read 0.0439), so
+# the bound keeps three times the largest such gap found as a margin. Sampled, not proven.
+A_MARGIN = 0.01
 
 
 def fitness_bound(scenarios, steps: int = 500, *, proximity: bool = True, spacing: float = SPACING,
@@ -41,14 +45,18 @@ def step_bounds(sc, steps: int = 500, *, proximity: bool = True, spacing: float 
     which the dead-end target forbids.
 
     With ``proximity=True`` (the default) it also charges the least proximity penalty of the
-    places the robot can be: at step t the robot is somewhere its body clears the walls, whose
-    geodesic distance to the target is at least the route's left after t steps (``c_t``), and the
-    term it earns is at most ``(1 - d) (1 - a_min)`` there (v <= 1, and no heading reads less than
-    :func:`proximity_floor`'s ``a_min``). So the bound is the largest such product over the
-    sampled places, with a place's d lowered by ``spacing`` (the bilinear distance field changes
-    by at most that within a grid cell) and never below ``c_t``. In a 12 cm corridor the side
-    sensors read 0.13 on the centre line, so this charges every H-tree step, and at the dead-end
-    target it credits the best trade of d against the end wall's readings, not 1.
+    places the robot can be. The term of step t is ``v (1 - a) (1 - d)`` with ``a`` read at the
+    pose before the step's move (sensors are read where ``mj_step`` computes them) and ``d`` at
+    the pose after it. That earlier pose is somewhere the body clears the walls (else the robot
+    has bumped) and at least the route's left after t steps (``c_t``) from the target; the
+    move changes d by at most one step's travel. So the term is at most ``(1 - d) (1 - a)`` with
+    ``a`` no less than :func:`proximity_floor`'s ``a_min`` there, less :data:`A_MARGIN`, and
+    ``d`` lowered by one step's travel plus the field's change within a grid cell
+    (``sqrt(2) spacing``), never below ``c_t``. The bound is the largest such product over the
+    sampled places: a sampled estimate with a margin, not a proof. In a 12 cm corridor the side
+    sensors read 0.13 on the centre line, so this charges the H-tree's corridor steps (junctions
+    have places that read 0), and at the dead-end target it credits the best trade of d against
+    the end wall's readings, not 1.
 
     With arrival (``target_radius`` > 0) both credit 1 from the earliest step at which the robot
     can be within the radius (the route less the largest geodesic distance of a point within the
@@ -63,11 +71,15 @@ def step_bounds(sc, steps: int = 500, *, proximity: bool = True, spacing: float 
         xy, a_min, _ = proximity_floor(sc, spacing, headings)
         origin, field = sc.distance_field
         g = bilinear(origin, field, xy, np)
+        slack = np.sqrt(2.0) * spacing + sc.robot.max_speed * mjcf.CONTROL_PERIOD
+        credit = 1.0 - np.maximum(a_min - A_MARGIN, 0.0)
         term = np.empty(steps)
         for k, c in enumerate(left):
-            ok = g + spacing >= c  # places whose cell holds a point at least c from the target
-            near = np.maximum(g[ok] - spacing, c)
-            term[k] = np.max((1.0 - np.clip(near / norm, 0.0, 1.0)) * (1.0 - a_min[ok]), initial=0.0)
+            ok = g + slack >= c  # places whose cell holds a point at least c from the target
+            if not ok.any():
+                raise RuntimeError(f"scenario {sc.name}: no sampled place is {c:.3f} m from the target")
+            near = np.maximum(g[ok] - slack, c)
+            term[k] = np.max((1.0 - np.clip(near / norm, 0.0, 1.0)) * credit[ok])
     else:
         term = 1.0 - np.clip(left / norm, 0.0, 1.0)
     if sc.target_radius > 0:

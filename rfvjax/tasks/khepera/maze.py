@@ -2,7 +2,7 @@
 lamps on or off. The default arena of the experiment is :mod:`.paper_arena`; ``family(arena=...)``
 selects either. The H-tree is harder than the paper's task: 12 cm corridors (side sensors read
 0.13 on the centre line), the target at the end of a dead end, 8 mm steps (its upper bound is
-0.797, :mod:`.bound`; a robot cannot keep earning at the target, but it can by shuttling along
+0.806, :mod:`.bound`; a robot cannot keep earning at the target, but it can by shuttling along
 the target's corridor, see :mod:`.planned`).
 
 The family (:func:`family`): one H-tree maze of 12 cm corridors (a complete binary tree of
