@@ -123,9 +123,9 @@ def proximity_floor(sc, spacing: float = SPACING, headings: int = HEADINGS):
     over ``headings`` evenly spaced headings of the largest of the eight proximity readings (the
     fitness's ``a``), and the heading that reads it. The readings come from the same ray casts
     and curve as the simulation (:func:`.robot.cast`, :func:`.robot.proximity`). Sampled, not
-    exact: between nodes and headings ``a`` may dip lower; docs/khepera.md records how little
-    finer sampling moves the bound. Depends only on the walls, the start and the robot, so it is
-    cached across the scenarios of a family.
+    exact: between nodes and headings ``a`` may dip lower, which :func:`step_bounds` covers with
+    :data:`A_MARGIN` (docs/khepera.md gives the sampling figures). Depends only on the walls,
+    the start and the robot, so it is cached across the scenarios of a family.
     """
     from rfvjax.tasks.khepera import robot
     from rfvjax.tasks.khepera.scenario import ROBOT_RADIUS
