@@ -105,9 +105,10 @@ def _arrival_geodesic(sc) -> float:
 
 def box_distance(p: np.ndarray, boxes) -> np.ndarray:
     """Distance from points p (N, 2) to the wall boxes of :func:`.robot.wall_boxes`: (N, W), 0 inside."""
+    from rfvjax.tasks.khepera.robot import box_frame
+
     c, u, h = boxes
-    rel = p[:, None, :] - c[None]
-    o = np.stack([rel[..., 0] * u[:, 0] + rel[..., 1] * u[:, 1], -rel[..., 0] * u[:, 1] + rel[..., 1] * u[:, 0]], -1)
+    o = box_frame(p[:, None, :] - c[None], u)
     return np.linalg.norm(np.maximum(np.abs(o) - h, 0.0), axis=-1)
 
 

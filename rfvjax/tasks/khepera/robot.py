@@ -48,8 +48,8 @@ import numpy as np
 
 from rfvjax.ordered import fmean, fsum
 
-__all__ = ["Params", "HTREE", "KHEPERA", "IR_CURVES", "wall_boxes", "cast", "RADIUS", "WHEEL_BASE", "MAX_SPEED",
-           "IR_RANGE", "LIGHT_RANGE", "LIGHT_HALF_ANGLE",
+__all__ = ["Params", "HTREE", "KHEPERA", "IR_CURVES", "wall_boxes", "box_frame", "cast", "RADIUS", "WHEEL_BASE",
+           "MAX_SPEED", "IR_RANGE", "LIGHT_RANGE", "LIGHT_HALF_ANGLE",
            "SENSORS", "SENSOR_POS", "SENSOR_DIR", "proximity", "light", "inputs", "INPUT_NAMES"]
 
 RADIUS = 0.0275  # body radius, m
@@ -143,6 +143,12 @@ def wall_boxes(walls, thickness):
     return (a + b) / 2, (b - a) / L[:, None], np.stack([L / 2, np.full_like(L, thickness / 2)], 1)
 
 
+def box_frame(vec, u, xp=np):
+    """Vectors ``vec`` (..., W, 2) in each wall box's frame: axis 0 along the wall (its unit
+    direction ``u``, (W, 2)), axis 1 across it (``u`` rotated by +90 degrees)."""
+    return xp.stack([vec[..., 0] * u[:, 0] + vec[..., 1] * u[:, 1], -vec[..., 0] * u[:, 1] + vec[..., 1] * u[:, 0]], -1)
+
+
 def cast(origin, direction, boxes, xp=np):
     """Planar ray casting against wall boxes (the walls are vertical boxes and every ray runs at
     mid-height, so the 3-D ray test reduces to 2-D slabs).
@@ -156,11 +162,8 @@ def cast(origin, direction, boxes, xp=np):
       misses every wall: for unit directions, the distance in metres.
     """
     c, u, h = boxes
-    rel = origin[:, None, :] - c[None]  # (R, W, 2)
-    # Box frame: axis 0 along the wall (u), axis 1 across it (u rotated by +90 degrees).
-    o = xp.stack([rel[..., 0] * u[:, 0] + rel[..., 1] * u[:, 1], -rel[..., 0] * u[:, 1] + rel[..., 1] * u[:, 0]], -1)
-    dv = direction[:, None, :]
-    v = xp.stack([dv[..., 0] * u[:, 0] + dv[..., 1] * u[:, 1], -dv[..., 0] * u[:, 1] + dv[..., 1] * u[:, 0]], -1)
+    o = box_frame(origin[:, None, :] - c[None], u, xp)  # (R, W, 2)
+    v = box_frame(direction[:, None, :], u, xp)
     parallel = xp.abs(v) < 1e-12
     inv = 1.0 / xp.where(parallel, 1.0, v)
     t1, t2 = (-h - o) * inv, (h - o) * inv
