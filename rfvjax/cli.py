@@ -130,7 +130,8 @@ def _khepera(args) -> int:
                     chunk=args.chunk, apriori=args.apriori, conditions=args.conditions, steps=args.steps,
                     eval_steps=args.eval_steps, resume=args.resume, progress=not args.no_progress, arena=args.arena,
                     out_of_hull=args.out_of_hull, sensor_noise=args.sensor_noise, noise=args.noise,
-                    noise_check=args.noise_check, simulator_noise=args.simulator_noise)
+                    noise_check=args.noise_check, simulator_noise=args.simulator_noise,
+                    apriori_consequents=args.apriori_consequents)
     except BAD_FILE_ERRORS as e:
         return _fail("khepera", e)
     return 0
@@ -454,6 +455,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"paper: 19 cm corridors, arrival ends the trial; htree: the harder 12 cm H-tree "
                          f"(default: {kh_run['arena']})")
     _out_of_hull_option(kh)
+    kh.add_argument("--apriori-consequents", choices=list(khepera.APRIORI_CONSEQUENTS),
+                    default=kh_run["apriori_consequents"],
+                    help="'frozen' keeps the a-priori rules whole; 'evolve' fixes only their sites and lets "
+                         "mutation change their coefficients (ours: the other reading of the paper's \"fixed "
+                         f"Voronoi sites\") (default: {kh_run['apriori_consequents']})")
     kh.add_argument("--sensor-noise", type=_unit_fraction("--sensor-noise"), default=kh_run["sensor_noise"],
                     metavar="STD",
                     help="evolve under Gaussian noise of this std on every normalised sensor reading, one frozen "

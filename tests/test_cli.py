@@ -163,6 +163,8 @@ def test_khepera_command_reports_a_bad_rule_file(tmp_path, capsys):
         khepera.run(tmp_path / "o", sensor_noise=0.02, noise="fresh")
     with pytest.raises(ValueError, match="noise='redrawn' needs sensor_noise > 0"):
         khepera.run(tmp_path / "o", noise="redrawn")
+    with pytest.raises(ValueError, match="apriori_consequents must be one of frozen, evolve, got 'free'"):
+        khepera.run(tmp_path / "o", apriori_consequents="free")
 
 @pytest.mark.slow
 def test_demo_writes_figures(tmp_path, capsys):

@@ -35,6 +35,7 @@ def _individual(seed, n_free, n_frozen=0):
 
 _cross = jax.jit(lambda k, a, b: ops.voronoi_crossover(k, a, b, SPEC))
 _mutate = jax.jit(lambda k, a: ops.mutate(k, a, PARAMS.ops, SPEC))
+_mutate_frozen_coeffs = jax.jit(jax.vmap(lambda k, a: ops.mutate(k, a, PARAMS.ops, SPEC, False), in_axes=(0, None)))
 _add = jax.jit(lambda k, a: ops.add_site(k, a, SPEC))
 _delete = jax.jit(lambda k, a: ops.delete_site(k, a, SPEC))
 
@@ -105,6 +106,21 @@ def test_mutation_add_delete_invariants(seed, n, frozen):
         # The output is unchanged at the point of insertion.
         np.testing.assert_allclose(np.asarray(_out(a, jnp.asarray(z))), np.asarray(_out(ind, jnp.asarray(z))),
                                    atol=1e-4)
+
+
+def test_mutation_may_change_frozen_consequents_but_never_frozen_sites():
+    # frozen_consequents=False: the rule is drawn among all active ones; a frozen one keeps its
+    # site bit for bit and gets new coefficients, a free one moves as with the default.
+    ind = _individual(5, 3, 3)
+    m = _mutate_frozen_coeffs(jax.random.split(jax.random.key(1), 200), ind)
+    site_moved = np.any(np.asarray(m.sites) != np.asarray(ind.sites)[None], axis=2)  # (200, K)
+    coeff_changed = np.any(np.asarray(m.coeffs) != np.asarray(ind.coeffs)[None], axis=(2, 3))
+    frozen, active = np.asarray(ind.frozen), np.asarray(ind.active)
+    assert np.all(coeff_changed.sum(1) == 1) and not np.any(coeff_changed[:, ~active])
+    assert not np.any(site_moved[:, frozen]) and np.array_equal(site_moved[:, ~frozen], coeff_changed[:, ~frozen])
+    hit_frozen = coeff_changed[:, frozen].any(1).mean()
+    assert 0.35 < hit_frozen < 0.65  # 3 of the 6 active rules are frozen
+    np.testing.assert_array_equal(np.asarray(m.frozen), np.broadcast_to(frozen, m.frozen.shape))
 
 
 _order = jax.jit(ops._stable_order, static_argnums=1)
@@ -401,6 +417,27 @@ def test_apriori_rules_survive_evolution():
         assert bool(jnp.all(ind.frozen[:4] & ind.active[:4]))
         np.testing.assert_array_equal(np.asarray(ind.sites[:4]), np.asarray(apriori.sites[:4]))
         np.testing.assert_array_equal(np.asarray(ind.coeffs[:4]), np.asarray(apriori.coeffs[:4]))
+
+
+@pytest.mark.slow
+def test_apriori_consequents_may_evolve_and_the_choice_is_checked_on_resume(tmp_path):
+    import dataclasses
+
+    apriori = jax.tree.map(lambda a: jnp.concatenate([a, jnp.zeros((6,) + a.shape[1:], a.dtype)]),
+                           _individual(0, 0, 4))
+    cfg = dataclasses.replace(CFG2, frozen_consequents=False)
+    path = tmp_path / "ga.npz"
+    state, _ = evolve(4, fitness2, cfg, generations=6, chunk=3, progress=False, apriori=apriori, checkpoint=path)
+    pop = state.population
+    assert bool(jnp.all(pop.frozen[:, :4] & pop.active[:, :4]))
+    np.testing.assert_array_equal(np.asarray(pop.sites[:, :4]), np.broadcast_to(apriori.sites[:4], (30, 4, 2)))
+    # Some individual's a-priori coefficients have moved (6 generations at mutation rate 0.3).
+    assert np.any(np.asarray(pop.coeffs[:, :4]) != np.asarray(apriori.coeffs[:4])[None])
+    assert checkpoint.read_meta(path)["frozen_consequents"] is False
+    with pytest.raises(checkpoint.CheckpointError, match="frozen_consequents=False; this run has "
+                                                         "frozen_consequents=True"):
+        evolve(4, fitness2, CFG2, generations=9, chunk=3, progress=False, apriori=apriori, checkpoint=path,
+               resume=True)
 
 
 def test_config_validation():

@@ -89,6 +89,12 @@ def test_table2_experiment_layout():
     assert khepera.table2([sim_noise]).splitlines()[4].startswith(
         "| **rfvjax RFV + a-priori (paper arena, evolved under the simulator's noise redrawn every generation; "
         "GA figures: best single noisy evaluations)** |")
+    # A-priori consequents left to evolve (ours): the a-priori rows say so, the plain ones not.
+    adaptive = {**s, "protocol": {"runs": 3, "generations": 5, "arena": "paper", "apriori_consequents": "evolve"},
+                "conditions": {"plain": cond, "apriori": cond}}
+    rows = khepera.table2([adaptive]).splitlines()
+    assert rows[4].startswith("| **rfvjax RFV (paper arena)** |")
+    assert rows[5].startswith("| **rfvjax RFV + a-priori (paper arena, a-priori consequents evolve, ours)** |")
     # A noise-free run's bests scored under sensor noise they never evolved with: a row of their own.
     checked = {**cond, "fitness_under_noise": {"mean": 0.1, "best": 0.12, "var": 0.0001, "draws": 8,
                                                "noise_std": 0.02}}

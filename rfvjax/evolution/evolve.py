@@ -231,15 +231,19 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
     ft_meta = None if finetune is None else finetune.meta()
     sched_meta = None if schedule is None else schedule.meta()
     meta = {"generations": generations, "runs": runs, "chunk": chunk, "pop_size": config.pop_size, "finetune": ft_meta,
-            "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta, "keyed": keyed}
+            "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta, "keyed": keyed,
+            "frozen_consequents": config.frozen_consequents}
     if checkpoint is not None and resume and Path(checkpoint).exists():
         expect = {"chunk": chunk, "runs": runs, "finetune": ft_meta, "pop_size": config.pop_size,
-                  "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta, "keyed": keyed}
+                  "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta, "keyed": keyed,
+                  "frozen_consequents": config.frozen_consequents}
         # Checkpoints written before the out-of-hull option existed used the one rule there was,
-        # and those written before task settings or schedules existed had none.
+        # those written before task settings or schedules existed had none, and those written
+        # before a-priori consequents could evolve kept them frozen.
         carry, done, history, saved = ckpt.load(checkpoint, carry, expect=expect,
                                                 missing={"out_of_hull": delaunay.LEGACY_OUT_OF_HULL, "task": None,
-                                                         "schedule": None, "keyed": False, "elapsed_s": None})
+                                                         "schedule": None, "keyed": False, "elapsed_s": None,
+                                                         "frozen_consequents": True})
         elapsed_before = saved["elapsed_s"]
         history = {k: list(np.moveaxis(v, -1, 0)) for k, v in history.items()}
     # Seconds spent in evolve over every session of this run, so that a resumed run can report

@@ -42,6 +42,11 @@ class GAConfig:
     elites: int = 1
     maximize: bool = False
     init_rules: tuple = (4, 12)  # initial number of (non-frozen) rules, drawn uniformly in [lo, hi]
+    # Whether a-priori (frozen) rules keep their consequents. The paper: "apriori rules, i.e.
+    # fixed Voronoi sites that will not be modified by evolution" (section 4). True reads that as
+    # the whole rule (site and consequent), the default; False as the site only, so mutation may
+    # change a frozen rule's coefficients (ours, the other reading of the sentence).
+    frozen_consequents: bool = True
 
     def __post_init__(self):
         if self.pop_size < 2:
@@ -147,7 +152,8 @@ def ask(key, state: GAState, params: GAParams, config: GAConfig):
     copies = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), p1, p2)
     kids = _select(do_x, kids, copies)
     n_kids = 2 * n_pairs
-    mut = jax.vmap(lambda k, c: ops.mutate(k, c, params.ops, spec))(jax.random.split(k_m, n_kids), kids)
+    mutate = lambda k, c: ops.mutate(k, c, params.ops, spec, config.frozen_consequents)  # noqa: E731
+    mut = jax.vmap(mutate)(jax.random.split(k_m, n_kids), kids)
     kids = _select(u[1] < params.p_mutation, mut, kids)
     kids = _add_some(k_a, kids, u[2] < params.p_add, spec)
     dele = jax.vmap(lambda k, c: ops.delete_site(k, c, spec))(jax.random.split(k_d, n_kids), kids)

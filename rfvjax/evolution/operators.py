@@ -3,7 +3,9 @@
 Every operator is a pure function of (key, individual(s), params, spec) on the fixed-capacity
 :class:`~rfvjax.controller.Controller` pytree; vmap them over a population. Rules:
 
-* **Frozen** (a-priori) rules are never moved, changed or removed, and every child has them.
+* **Frozen** (a-priori) rules are never moved or removed, and every child has them. Their
+  consequents stay as written too, unless ``mutate(..., frozen_consequents=False)`` (ours: see
+  :class:`rfvjax.evolution.GAConfig`).
 * A controller keeps at least ``min_rules`` active rules (default ``n + 1``, the fewest that can
   span a simplex of the n-dimensional rule-input space) and at most its capacity K.
 * Inactive slots carry junk; no operator reads it as a rule.
@@ -110,19 +112,23 @@ def voronoi_crossover(key, p1: Controller, p2: Controller, spec: ControllerSpec)
     return child(k1, side1, ~side2, p1), child(k2, ~side1, side2, p2)
 
 
-def mutate(key, ind: Controller, params: OperatorParams, spec: ControllerSpec) -> Controller:
+def mutate(key, ind: Controller, params: OperatorParams, spec: ControllerSpec,
+           frozen_consequents: bool = True) -> Controller:
     """Gaussian mutation of one random non-frozen rule: its site and all its coefficients.
 
     Fixed standard deviations (no self-adaptation); the site is clipped to the unit cube.
+    ``frozen_consequents=False`` (a static bool) draws the rule among all active ones instead,
+    and a frozen rule drawn keeps its site but has its coefficients mutated.
     """
     k1, k2, k3 = jax.random.split(key, 3)
-    free = _free(ind)
+    free = _free(ind) if frozen_consequents else ind.active
     k = _pick(k1, free)
     hit = (jnp.arange(spec.capacity) == k) & jnp.any(free)
+    move = hit if frozen_consequents else hit & ~ind.frozen
     # Draw noise for the one rule only: random bits are a large share of a generation on CPU.
     ds = params.sigma_site * jax.random.normal(k2, ind.sites.shape[1:], ind.sites.dtype)
     dc = params.sigma_coeff * jax.random.normal(k3, ind.coeffs.shape[1:], ind.coeffs.dtype)
-    sites = jnp.where(hit[:, None], jnp.clip(ind.sites + ds[None], 0.0, 1.0), ind.sites)
+    sites = jnp.where(move[:, None], jnp.clip(ind.sites + ds[None], 0.0, 1.0), ind.sites)
     coeffs = jnp.where(hit[:, None, None], ind.coeffs + dc[None], ind.coeffs)
     return ind._replace(sites=sites, coeffs=coeffs)
 

@@ -46,6 +46,8 @@ __all__ = ["run", "table2", "comparison_line", "PAPER_TABLE2", "CONDITIONS", "AR
 PAPER_TABLE2 = {"RFV": {"mean": 0.7728, "best": 0.8723, "var": 0.0686},
                 "RFV + a-priori": {"mean": 0.8510, "best": 0.8835, "var": 0.0255}}
 CONDITIONS = {"plain": "RFV", "apriori": "RFV + a-priori"}
+# How the a-priori rules are fixed: whole (the default), or their sites only (ours).
+APRIORI_CONSEQUENTS = ("frozen", "evolve")
 ARENAS = ("paper", "htree")  # the first is the default
 
 FULL = {"runs": 10, "generations": 200}  # the paper's protocol
@@ -162,6 +164,8 @@ def table2(summaries, *, benchmark: bool = False) -> str:
         for cond, r in s["conditions"].items():
             f, b = r["fitness"], r["best_controller"]
             where = [f"{arena} arena"] if arena else []
+            if cond == "apriori" and pr.get("apriori_consequents", "frozen") != "frozen":
+                where.append("a-priori consequents evolve, ours")
             if pr.get("sensor_noise") or pr.get("simulator_noise"):  # evolved under noise
                 redrawn = pr.get("noise") == "redrawn"  # summaries from before redrawn noise: frozen
                 kinds = _noise_kinds(pr.get("sensor_noise"), pr.get("simulator_noise"))
@@ -217,7 +221,8 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         seed: int = 0, pop_size: int = 50, chunk: int = 5, apriori=None, conditions=("plain", "apriori"),
         steps: int = 500, eval_steps: int = 800, resume: bool = False, progress: bool = True,
         arena: str = "paper", out_of_hull: str | None = None, sensor_noise: float = 0.0,
-        noise: str = "frozen", noise_check: float = NOISE_CHECK, simulator_noise: bool = False) -> dict:
+        noise: str = "frozen", noise_check: float = NOISE_CHECK, simulator_noise: bool = False,
+        apriori_consequents: str = "frozen") -> dict:
     """Runs the protocol for each condition and writes the results folder; returns the summary.
 
     The defaults are a reduced protocol (:data:`REDUCED`; :data:`FULL` is the paper's);
@@ -249,6 +254,10 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         Simulator 2.0: uniform, mostly multiplicative noise on every reading and every move,
         :func:`rfvjax.tasks.khepera.sim.simulator_sensor_noise`), frozen or redrawn as ``noise``
         says, and treated as ``sensor_noise`` is above (alone or with it).
+      apriori_consequents: ``"frozen"`` (the default: the a-priori rules are kept whole, as
+        their sites are) or ``"evolve"``: their sites stay fixed but mutation may change their
+        coefficients (ours: the other reading of the paper's "fixed Voronoi sites that will not
+        be modified by evolution"; :class:`rfvjax.evolution.GAConfig` ``frozen_consequents``).
       noise_check: for a noise-free run, each run's best is also scored under Gaussian sensor
         noise of this std (:data:`FRESH_DRAWS` draws, ``fitness_under_noise``; 0: skip). Ours,
         not the paper's: real and simulated Khepera sensors are noisy, and on the paper arena a
@@ -269,6 +278,9 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         raise ValueError("noise='redrawn' needs sensor_noise > 0 or simulator_noise (there is nothing to redraw)")
     if not (0 <= noise_check < 1):
         raise ValueError(f"noise_check must be in [0, 1), got {noise_check!r}")
+    if apriori_consequents not in APRIORI_CONSEQUENTS:
+        raise ValueError(f"apriori_consequents must be one of {', '.join(APRIORI_CONSEQUENTS)}, "
+                         f"got {apriori_consequents!r}")
     redraw = noise == "redrawn"
     noisy = bool(sensor_noise) or bool(simulator_noise)
     import jax
@@ -294,11 +306,13 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
     noise_key = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM) if noisy and not redraw else None
     train_config = sim.TaskConfig(steps=steps, sensor_noise=sensor_noise, simulator_noise=bool(simulator_noise))
     fitness = sim.fitness_fn(world, spec, train_config, key=noise_key, redraw=redraw)
-    config = GAConfig(spec, pop_size=pop_size, maximize=True, init_rules=(spec.n_rule_inputs + 1, 16))
+    config = GAConfig(spec, pop_size=pop_size, maximize=True, init_rules=(spec.n_rule_inputs + 1, 16),
+                      frozen_consequents=apriori_consequents == "frozen")
     print(f"Khepera light-signal task ({arena} arena): {', '.join(conditions)}; {runs} runs x {generations} "
           f"generations, "
           f"population {pop_size}, {len(train)} scenarios x {steps} steps"
           + "".join(f", {k}" for k in _noise_kinds(sensor_noise, simulator_noise)) + (f" ({noise})" if noisy else "")
+          + (", a-priori consequents evolve (ours)" if apriori_consequents != "frozen" else "")
           + f", on {len(jax.devices())} "
           f"{jax.devices()[0].platform} device(s); results go to {out.resolve()}")
     bound = sim.fitness_bound(train, steps)  # after the banner: a few seconds of ray casts
@@ -355,6 +369,8 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
                 **({} if noisy else {"noise_check": noise_check}),
                 "light_seen_threshold": light_seen,
                 "apriori_rules": str(apriori_path) if "apriori" in conditions else None,
+                # Recorded only when it is not the default, so older summaries read as frozen.
+                **({"apriori_consequents": apriori_consequents} if apriori_consequents != "frozen" else {}),
                 "full_protocol": runs == FULL["runs"] and generations == FULL["generations"] and pop_size == 50}
     summary = _summary(protocol, res, bound, walls, compile_s)
     if set(conditions) == set(CONDITIONS) and runs >= 2:
