@@ -43,7 +43,7 @@ def read_bests(folder: Path, cond: str, protocol: dict, spec, apriori):
         raise FileNotFoundError(f"{path}: no checkpoint for condition {cond!r} in this folder")
     meta = checkpoint.read_meta(path)
     config = GAConfig(spec, pop_size=protocol["pop_size"], maximize=True, init_rules=tuple(protocol["init_rules"]),
-                      frozen_consequents=protocol.get("apriori_consequents", "frozen") == "frozen")
+                      frozen_consequents=meta.get("frozen_consequents", True))
 
     def never(pop):  # traced only if generations are left to run
         raise RuntimeError(f"{path} is not finished: finish it with `rfvjax khepera ... --resume` first")

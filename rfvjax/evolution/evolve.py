@@ -234,9 +234,8 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
             "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta, "keyed": keyed,
             "frozen_consequents": config.frozen_consequents}
     if checkpoint is not None and resume and Path(checkpoint).exists():
-        expect = {"chunk": chunk, "runs": runs, "finetune": ft_meta, "pop_size": config.pop_size,
-                  "out_of_hull": config.spec.out_of_hull, "task": task, "schedule": sched_meta, "keyed": keyed,
-                  "frozen_consequents": config.frozen_consequents}
+        # Every setting but the length must match: a resume may run a finished run on.
+        expect = {k: v for k, v in meta.items() if k != "generations"}
         # Checkpoints written before the out-of-hull option existed used the one rule there was,
         # those written before task settings or schedules existed had none, and those written
         # before a-priori consequents could evolve kept them frozen.

@@ -124,7 +124,7 @@ def mutate(key, ind: Controller, params: OperatorParams, spec: ControllerSpec,
     free = _free(ind) if frozen_consequents else ind.active
     k = _pick(k1, free)
     hit = (jnp.arange(spec.capacity) == k) & jnp.any(free)
-    move = hit if frozen_consequents else hit & ~ind.frozen
+    move = hit & ~ind.frozen  # a frozen rule is hit only with frozen_consequents=False
     # Draw noise for the one rule only: random bits are a large share of a generation on CPU.
     ds = params.sigma_site * jax.random.normal(k2, ind.sites.shape[1:], ind.sites.dtype)
     dc = params.sigma_coeff * jax.random.normal(k3, ind.coeffs.shape[1:], ind.coeffs.dtype)
