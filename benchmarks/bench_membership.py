@@ -3,14 +3,20 @@
 (a) cold: 10,000 queries of one site set (K=32, n=6), inside its hull, under the least-virtual rule
 (scipy's Delaunay(sites) is its oracle);
 (b) warm: 50 site sets x 2,000 sequential queries along a smooth random trajectory each;
-(c) prepared: the site set of (a) made ready once (``delaunay.prepare``; scipy: its Delaunay
-build), then the queries of (a) (``delaunay.query``; scipy: find_simplex + barycentric
-coordinates on the prebuilt triangulation), timed apart;
+(c) prepared: the site set of (a) made ready once (``delaunay.prepare``: the LP data and the
+whole triangulation with its adjacency; scipy: its Delaunay build), then the queries of (a)
+(``delaunay.query``, walking that triangulation; scipy: find_simplex + barycentric coordinates
+on the prebuilt triangulation), timed apart; (c0) the same queries prepared without a
+triangulation (``capacity=0``: every query an LP solve, as before); (c') vmap over one-query
+``query`` calls;
 (a') the queries of (a) as ``jax.vmap`` over one-query calls, against scipy's cold figure;
 (d) cube-wide: queries uniform over the unit cube under the default "large-simplex" rule,
 against scipy's Delaunay of the sites plus the large simplex's vertices (the paper's "very
 large triangle", renormalised: the same rule, so the error column is a check);
-(e) how the cold batch of (a) scales: n = 2 and n = 3 (the plant) at K = 32, and K = 64 at n = 6.
+(d') the queries of (d) on a prepared rule base, against scipy's prebuilt triangulation of the
+sites with the large simplex's vertices (find_simplex + barycentric + renormalising);
+(e) how the cold batch of (a) scales: n = 2 and n = 3 (the plant) at K = 32, and K = 64 at n = 6;
+(e') the same for prepared queries (preparation times in the note).
 SciPy path: Delaunay build per site set + find_simplex + barycentric coordinates in NumPy.
 Compile time is reported apart; times are medians of repeats. Appends the table to
 benchmarks/RESULTS.md unless --no-record.
@@ -26,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfvjax.delaunay import membership, membership_trajectory, prepare, query
+from rfvjax.delaunay import membership, membership_trajectory, prepare, query, query_info
 from rfvjax.testing import scipy_large_simplex_membership, scipy_membership, scipy_query
 
 try:  # run as a script or as a module
@@ -62,6 +68,57 @@ def _compiled(fn, *args):
     return time.perf_counter() - t0
 
 
+def _large_simplex(n, margin=2.0):
+    # The bounding simplex of rfvjax.testing.scipy_large_simplex_membership, restated.
+    side = n * (1.0 + margin) + margin
+    v0 = -margin * np.ones(n)
+    return np.vstack([v0, v0 + side * np.eye(n)])
+
+
+def _scipy_large_simplex_query(tri, K, x):
+    """scipy_large_simplex_membership on a prebuilt triangulation of the sites and vertices."""
+    n = x.shape[1]
+    s = tri.find_simplex(x)
+    T = tri.transform[s]
+    b = np.einsum("qij,qj->qi", T[:, :n, :], x - T[:, n, :])
+    full = np.zeros((len(x), tri.points.shape[0]))
+    np.put_along_axis(full, tri.simplices[s], np.c_[b, 1.0 - b.sum(1)], 1)
+    mu = np.maximum(full[:, :K], 0.0)
+    return mu / mu.sum(1, keepdims=True)
+
+
+def _prepared(sites, xq, repeats):
+    """In-hull queries ``xq`` on a prepared rule base (least-virtual rule) and on scipy's prebuilt
+    Delaunay(sites): preparation and queries timed apart, compile time apart."""
+    from scipy.spatial import Delaunay
+
+    s_j, a_j, x_j = jnp.asarray(sites, jnp.float32), jnp.ones(len(sites), bool), jnp.asarray(xq, jnp.float32)
+    prep = functools.partial(prepare, out_of_hull="least-virtual")
+    t0 = time.perf_counter()
+    rb = jax.block_until_ready(prep(s_j, a_j))
+    jax.block_until_ready(query(rb, x_j))
+    r = dict(rb=rb, compile=time.perf_counter() - t0)
+    r["prep"] = _time(lambda: prep(s_j, a_j), repeats)
+    r["prep_sp"] = _time(lambda: Delaunay(sites), repeats)
+    r["query"] = _time(lambda: query(rb, x_j), repeats)
+    tri = Delaunay(sites)
+    r["query_sp"] = _time(lambda: scipy_query(tri, xq), repeats)
+    r["err"] = float(np.nanmax(np.abs(np.asarray(query(rb, x_j)) - scipy_query(tri, xq)[0])))
+    r["steps"] = float(np.mean(np.asarray(query_info(rb, x_j)[1].pivots)))
+    r["cells"] = "LP only: over capacity" if rb.tri is None else f"{int(rb.tri.count):,} cells"
+    return r
+
+
+def _prepared_row(name, rng, K, n, Q, repeats):
+    """(c)'s prepared queries for another K and n, scipy in the same run."""
+    sites = rng.random((K, n))
+    r = _prepared(sites, rng.dirichlet(np.ones(K) * 0.5, Q) @ sites, repeats)
+    return [name, f"{Q:,} queries", f"{Q / r['query']:,.0f}", f"{Q / r['query_sp']:,.0f}",
+            f"{r['query_sp'] / r['query']:.2f}x", f"{r['compile']:.1f}",
+            f"max |err| {r['err']:.1e}; preparation {r['prep'] * 1e3:.1f} ms (scipy {r['prep_sp'] * 1e3:.1f} ms); "
+            f"{r['steps']:.2f} walk steps/query; {r['cells']}"]
+
+
 def _cold_row(name, rng, K, n, Q, repeats):
     """(a)'s cold batch for another K and n, scipy in the same run."""
     sites = rng.random((K, n))
@@ -95,17 +152,15 @@ def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0, scales=((32, 2), 
     # (c) Prepared once, queried many times; both sides timed apart.
     from scipy.spatial import Delaunay
 
-    prep = functools.partial(prepare, out_of_hull="least-virtual")
-    t0 = time.perf_counter()
-    rb = jax.block_until_ready(prep(s_j, a_j))
-    jax.block_until_ready(query(rb, x_j))
-    prep_compile = time.perf_counter() - t0
-    t_prep = _time(lambda: prep(s_j, a_j), repeats)
-    t_prep_sp = _time(lambda: Delaunay(sites), repeats)
-    t_query = _time(lambda: query(rb, x_j), repeats)
-    tri = Delaunay(sites)
-    t_query_sp = _time(lambda: scipy_query(tri, xq), repeats)
-    err_q = float(np.nanmax(np.abs(np.asarray(query(rb, x_j)) - scipy_query(tri, xq)[0])))
+    c = _prepared(sites, xq, repeats)
+    rb, prep_compile, t_prep, t_prep_sp = c["rb"], c["compile"], c["prep"], c["prep_sp"]
+    t_query, t_query_sp, err_q, steps_q = c["query"], c["query_sp"], c["err"], c["steps"]
+    rb0 = prepare(s_j, a_j, out_of_hull="least-virtual", capacity=0)
+    lp_compile = _compiled(lambda: query(rb0, x_j))
+    t_query_lp = _time(lambda: query(rb0, x_j), repeats)
+    walk_one = jax.jit(jax.vmap(lambda q: query(rb, q)))
+    walk_one_compile = _compiled(walk_one, x_j)
+    t_walk_one = _time(lambda: walk_one(x_j), repeats)
 
     # (a') What a JAX user writes first: vmap over one-query calls.
     per_query = jax.jit(jax.vmap(lambda q: membership(s_j, a_j, q, out_of_hull="least-virtual")))
@@ -121,6 +176,19 @@ def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0, scales=((32, 2), 
     t_wide = _time(lambda: wide(s_j, a_j, xu_j), repeats)
     t_wide_sp = _time(lambda: scipy_large_simplex_membership(sites, xu), repeats)
     err_w = float(np.nanmax(np.abs(np.asarray(wide(s_j, a_j, xu_j)) - scipy_large_simplex_membership(sites, xu))))
+    # (d') The same queries on a prepared rule base; scipy's large-simplex triangulation prebuilt.
+    t0 = time.perf_counter()
+    rbw = jax.block_until_ready(prepare(s_j, a_j))
+    jax.block_until_ready(query(rbw, xu_j))
+    wide_prep_compile = time.perf_counter() - t0
+    t_wide_prep = _time(lambda: prepare(s_j, a_j), repeats)
+    big = np.vstack([sites, _large_simplex(n)])
+    t_wide_prep_sp = _time(lambda: Delaunay(big), repeats)
+    t_wide_q = _time(lambda: query(rbw, xu_j), repeats)
+    tri_big = Delaunay(big)
+    t_wide_q_sp = _time(lambda: _scipy_large_simplex_query(tri_big, K, xu), repeats)
+    err_wq = float(np.nanmax(np.abs(np.asarray(query(rbw, xu_j)) - _scipy_large_simplex_query(tri_big, K, xu))))
+    steps_w = float(np.mean(np.asarray(query_info(rbw, xu_j)[1].pivots)))
 
     pop = rng.random((P, K, n))
     xs = smooth_trajectories(rng, pop, T)
@@ -145,13 +213,25 @@ def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0, scales=((32, 2), 
         ["(c) prepared: preparation", "1 site set", f"{t_prep * 1e3:.1f} ms", f"{t_prep_sp * 1e3:.1f} ms",
          f"{t_prep_sp / t_prep:.2f}x", f"{prep_compile:.1f}", "times, not rates; compile covers (c)"],
         ["(c) prepared: queries", f"{Q:,} queries", f"{Q / t_query:,.0f}", f"{Q / t_query_sp:,.0f}",
-         f"{t_query_sp / t_query:.2f}x", "", f"max |err| {err_q:.1e}"],
+         f"{t_query_sp / t_query:.2f}x", "", f"max |err| {err_q:.1e}; {steps_q:.2f} walk steps/query; "
+         f"{c['cells']}"],
+        ["(c0) prepared without triangulation: queries", f"{Q:,} queries", f"{Q / t_query_lp:,.0f}",
+         f"{Q / t_query_sp:,.0f}", f"{t_query_sp / t_query_lp:.2f}x", f"{lp_compile:.1f}", "every query an LP solve"],
+        ["(c') prepared, vmap over single queries", f"{Q:,} queries", f"{Q / t_walk_one:,.0f}",
+         f"{Q / t_query_sp:,.0f}", f"{t_query_sp / t_walk_one:.2f}x", f"{walk_one_compile:.1f}", "scipy as in (c)"],
         ["(a') cold, vmap over single queries", f"{Q:,} queries", f"{Q / t_vmap:,.0f}", f"{Q / t_cold_sp:,.0f}",
          f"{t_cold_sp / t_vmap:.2f}x", f"{vmap_compile:.1f}", f"max |err| {err_v:.1e}; scipy as in (a)"],
         ["(d) cube-wide, large-simplex rule", f"{Q:,} queries", f"{Q / t_wide:,.0f}", f"{Q / t_wide_sp:,.0f}",
          f"{t_wide_sp / t_wide:.2f}x", f"{wide_compile:.1f}", f"max |diff| {err_w:.1e}"],
+        ["(d') cube-wide, prepared: preparation", "1 site set", f"{t_wide_prep * 1e3:.1f} ms",
+         f"{t_wide_prep_sp * 1e3:.1f} ms", f"{t_wide_prep_sp / t_wide_prep:.2f}x", f"{wide_prep_compile:.1f}",
+         "times, not rates; compile covers (d')"],
+        ["(d') cube-wide, prepared: queries", f"{Q:,} queries", f"{Q / t_wide_q:,.0f}", f"{Q / t_wide_q_sp:,.0f}",
+         f"{t_wide_q_sp / t_wide_q:.2f}x", "", f"max |diff| {err_wq:.1e}; {steps_w:.2f} walk steps/query; "
+         f"{int(rbw.tri.count):,} cells"],
     ]
     rows += [_cold_row(f"(e) cold, K={k} n={d}", rng, k, d, Q, repeats) for k, d in scales]
+    rows += [_prepared_row(f"(e') prepared, K={k} n={d}", rng, k, d, Q, repeats) for k, d in scales]
     header = ["case", "size", "rfvjax memberships/s", "scipy memberships/s", "speed-up", "compile s", "note"]
     return header, rows, dict(K=K, n=n, dtype="float32", repeats=repeats)
 

@@ -503,7 +503,7 @@ def _vmap_case():
     sites, active = _padded(rng.random((10, 3)), cap=12)
     sites, active = jnp.asarray(sites, jnp.float32), jnp.asarray(active)
     x = jnp.asarray(rng.random((40, 3)), jnp.float32)
-    rb = delaunay.prepare(sites, active)
+    rb = delaunay.prepare(sites, active, capacity=0)  # the LP search (the walk's: test_triangulation)
     return rng, x, lambda q: delaunay.query(rb, q, chunk=16)
 
 
@@ -532,7 +532,7 @@ def test_vmap_over_single_queries_gives_the_batched_bits_and_gradients():
     assert np.abs(np.asarray(g)).max() > 0
     pop = jnp.asarray(rng.random((3, 12, 3)), jnp.float32)
     act = jnp.asarray(np.arange(12) < np.array([[5], [9], [12]]))
-    rbs = jax.vmap(delaunay.prepare)(pop, act)
+    rbs = jax.vmap(lambda s, a: delaunay.prepare(s, a, capacity=0))(pop, act)
     mus = jax.vmap(lambda r, q: delaunay.query(r, q, chunk=16))(rbs, x[:3])
     for p in range(3):
         np.testing.assert_array_equal(np.asarray(mus[p]), np.asarray(membership(pop[p], act[p], x[p])))
@@ -540,14 +540,15 @@ def test_vmap_over_single_queries_gives_the_batched_bits_and_gradients():
 
 @pytest.mark.slow
 def test_prepared_queries_equal_membership_bit_for_bit():
-    """prepare once, query many times: membership's bits, for batches (chunked too), a lone
-    query and a population of rule bases under vmap."""
+    """prepare once without a triangulation (capacity=0), query many times: membership's bits,
+    for batches (chunked too), a lone query and a population of rule bases under vmap; with
+    one (the default), the same to rounding."""
     rng = np.random.default_rng(7)
     sites, active = _padded(rng.random((12, 3)), cap=16)
     sites, active = jnp.asarray(sites, jnp.float32), jnp.asarray(active)
     x = jnp.asarray(np.concatenate([rng.random((30, 3)), _inside_queries(rng, np.asarray(sites[:12]), 30)]),
                     jnp.float32)
-    rb = delaunay.prepare(sites, active)
+    rb = delaunay.prepare(sites, active, capacity=0)
     mu = np.asarray(membership(sites, active, x, chunk=16))  # 60 queries in chunks of 16: lax.map
     np.testing.assert_array_equal(np.asarray(delaunay.query(rb, x, chunk=16)), mu)
     np.testing.assert_array_equal(np.asarray(delaunay.query(rb, x[5])), mu[5])  # a lone query
@@ -561,13 +562,17 @@ def test_prepared_queries_equal_membership_bit_for_bit():
     # A population of rule bases, prepared and queried under vmap.
     pop = jnp.asarray(rng.random((3, 16, 3)), jnp.float32)
     act = jnp.asarray(np.arange(16) < np.array([[5], [9], [16]]))
-    rbs = jax.vmap(delaunay.prepare)(pop, act)
+    rbs = jax.vmap(lambda s, a: delaunay.prepare(s, a, capacity=0))(pop, act)
     with pytest.raises(ValueError, match="vmap"):
         delaunay.query(rbs, x)
     mus = jax.vmap(lambda r: delaunay.query(r, x, chunk=16))(rbs)
     for p in range(3):
         np.testing.assert_array_equal(np.asarray(mus[p]), np.asarray(membership(pop[p], act[p], x, chunk=16)))
     assert np.all(np.asarray(mus)[~np.broadcast_to(np.asarray(act)[:, None], mus.shape)] == 0)
+    # With the triangulation: the same simplices, memberships to rounding, under vmap too.
+    np.testing.assert_allclose(np.asarray(delaunay.query(delaunay.prepare(sites, active), x)), mu, atol=1e-5)
+    walked = jax.vmap(lambda r: delaunay.query(r, x, chunk=16))(jax.vmap(delaunay.prepare)(pop, act))
+    np.testing.assert_allclose(np.asarray(walked), np.asarray(mus), atol=1e-5)
 
 
 WARM_NAN_CASE = Path(__file__).parent / "data" / "warm_nan_case.npz"

@@ -58,6 +58,19 @@ sites are active:
   is *converged* only when its basis is both primal and dual feasible: the dual simplex keeps
   dual feasibility only up to its tolerances, and a lane that lost it is solved cold instead.
 
+* **Prepared queries walk a cached triangulation.** The optimal bases over all queries are the
+  cells of one regular triangulation, and a dual pivot is a step into the cell across a facet.
+  :func:`prepare` discovers every cell once, breadth first by those pivots, and keeps each
+  cell's basis, fresh inverse, dual-feasibility test and neighbours in fixed-capacity tables
+  (:mod:`~rfvjax.delaunay.triangulation`); :func:`query` then walks from the cell of the
+  query's grid box, stepping across the facet of the most negative weight (the dual simplex's
+  own row choice), ~0.1-1.7 steps a query instead of ~3-11 LP pivots that price every site.
+  A walk is accepted by the LP's own tests (primal feasible, exact prices dual feasible), so it
+  ends in the LP's simplex; weights come from the cell's fresh inverse, equal to the LP path's
+  to rounding (~1e-6), not bit for bit. Queries whose walk fails, and every query of a
+  triangulation that outgrew its capacity, are LP solves. :func:`membership` and the closed
+  loops do not use it: their numbers are unchanged.
+
 * A query's result does not depend on the batch it is solved in, bit for bit: sums and small
   products add in a fixed order (:mod:`rfvjax.ordered`), a lone query is solved as two, and the
   compacted batch solvers resume a lane's pivots exactly, so every lane follows the pivot path
@@ -88,6 +101,7 @@ from rfvjax.delaunay.lp import (DEFAULT_OUT_OF_HULL, LEGACY_OUT_OF_HULL, OUT_OF_
 from rfvjax.delaunay.readout import basic_weights, grouped, weights
 from rfvjax.delaunay.simplex import recover, recover_batch, solve_dual, solve_dual_batch, solve_primal
 from rfvjax.delaunay.tracking import track
+from rfvjax.delaunay.triangulation import Triangulation
 
 __all__ = [
     "OUT_OF_HULL",
@@ -119,4 +133,5 @@ __all__ = [
     "membership_trajectory",
     "outside_hull",
     "track",
+    "Triangulation",
 ]

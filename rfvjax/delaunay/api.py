@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -14,6 +15,7 @@ from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, SiteSet, build, check_
 from rfvjax.delaunay.readout import basis_memberships, refined_xB
 from rfvjax.delaunay.simplex import solve_primal
 from rfvjax.delaunay.tracking import track
+from rfvjax.delaunay.triangulation import Triangulation, default_capacity, discover, locate
 from rfvjax.ordered import first, fsum, twice
 
 __all__ = ["Prepared", "membership", "membership_info", "membership_trajectory", "outside_hull", "prepare", "query",
@@ -26,10 +28,15 @@ class Prepared(NamedTuple):
     What :func:`membership` builds on every call (the LP's data and one solved anchor query per
     site, the warm starts of cold queries), kept. A pytree of arrays: it passes through
     ``jax.jit`` and ``jax.vmap`` (a population of rule bases prepared at once).
+
+    With ``tri`` (:func:`prepare`'s default) queries walk the cached triangulation
+    (:mod:`~rfvjax.delaunay.triangulation`) and only queries whose walk fails go to the LP;
+    without it (``capacity=0``, and inside :func:`membership`) every query is an LP solve.
     """
 
     ss: SiteSet
     anchors: Anchors
+    tri: Triangulation | None = None
 
 def membership_info(sites, active, x, *, chunk: int = 1024, out_of_hull: str = DEFAULT_OUT_OF_HULL):
     """Like :func:`membership`, also returning :class:`Info` (convergence flag, pivot counts)."""
@@ -63,12 +70,37 @@ class _Found(NamedTuple):
 
 def _search_impl(prepared: Prepared, flat, chunk) -> _Found:
     """Optimal bases of queries ``flat`` (Q, n), ``chunk`` at a time (``lax.map``)."""
-    ss, anchors = prepared
+    ss, anchors, tri = prepared
     Q, n = flat.shape
 
-    def solve(qs):
+    def lp(qs):
         st = solve_chunk(ss, anchors, qs)
         return _Found(st.basis, st.Binv, st.converged, st.pivots)
+
+    def walk(qs):
+        basis, Binv, found, steps = jax.vmap(lambda q: locate(ss, tri, q))(qs)
+        walked = _Found(basis, Binv, found, steps)
+        # Queries whose walk failed (it ended in a cell whose exact prices fail the dual test,
+        # or past its cap; every one on an incomplete triangulation) are solved by the LP, and
+        # only they take its result: a query's answer does not depend on its batch. A few are
+        # gathered into a small LP batch; many, the whole chunk. One branch per chunk.
+        F = max(2, qs.shape[0] // 16)
+
+        def keep(w, s, where):
+            return jnp.where(where.reshape((-1,) + (1,) * (w.ndim - 1)), s, w)
+
+        def few():
+            idx = jnp.argsort(found)[:F]  # stable: failed lanes first
+            sub = lp(qs[idx])
+            return jax.tree.map(lambda w, s: w.at[idx].set(keep(w[idx], s, ~found[idx])), walked, sub)
+
+        def every():
+            return jax.tree.map(lambda w, s: keep(w, s, ~found), walked, lp(qs))
+
+        failed = jnp.sum(~found)
+        return jax.lax.switch(jnp.minimum(failed, 1) + (failed > F), [lambda: walked, few, every])
+
+    solve = lp if tri is None else walk
 
     if Q == 1:
         # A batch of one is squeezed away and compiled with other fusions (fused multiply-adds
@@ -183,10 +215,19 @@ def membership(sites, active, x, *, chunk: int = 1024, out_of_hull: str = DEFAUL
     return membership_info(sites, active, x, chunk=chunk, out_of_hull=out_of_hull)[0]
 
 
-def prepare(sites, active, *, out_of_hull: str = DEFAULT_OUT_OF_HULL) -> Prepared:
+def prepare(sites, active, *, out_of_hull: str = DEFAULT_OUT_OF_HULL, capacity: int | None = None) -> Prepared:
     """Makes a rule base's sites ready for many :func:`query` calls (checked like
-    :func:`membership`'s). ``query(prepare(sites, active), x)`` gives :func:`membership`'s
-    memberships bit for bit; preparing once saves its per-call cost (a cold solve per site).
+    :func:`membership`'s): the LP's data, one solved anchor per site, and the whole
+    triangulation with each cell's neighbours (:mod:`~rfvjax.delaunay.triangulation`), which a
+    query then walks instead of pricing every site at every pivot.
+
+    ``query(prepare(...), x)`` gives :func:`membership`'s simplex for every query, and its
+    memberships to rounding (each cell's inverse is computed fresh, where the LP's comes from
+    its pivots; ~1e-6 in float32). ``capacity`` bounds the cells kept (default
+    :func:`~rfvjax.delaunay.triangulation.default_capacity`, twice those of random sites); a
+    triangulation that does not fit is dropped with a warning and queries use the LP.
+    ``capacity=0`` keeps no triangulation: then ``query`` gives :func:`membership`'s
+    memberships bit for bit.
 
     Example:
       >>> import jax.numpy as jnp
@@ -196,10 +237,25 @@ def prepare(sites, active, *, out_of_hull: str = DEFAULT_OUT_OF_HULL) -> Prepare
     """
     check_out_of_hull(out_of_hull)
     sites, active, _ = _check(sites, active, None)
-    return _prepare_jit(sites, active, out_of_hull)
+    K, n = sites.shape
+    if capacity is None:
+        capacity = default_capacity(K, n)
+    if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 0:
+        raise ValueError(f"capacity must be an int >= 0 (0: no triangulation), got {capacity!r}")
+    prepared = _prepare_jit(sites, active, out_of_hull, int(capacity))
+    if prepared.tri is not None and not isinstance(prepared.tri.complete, jax.core.Tracer):
+        if not bool(prepared.tri.complete):
+            warnings.warn(f"the triangulation of these {K} sites in {n}-D does not fit capacity={capacity} "
+                          f"(or met a hash collision): queries use the LP solver (slower, same simplices); "
+                          f"pass a larger capacity to prepare", RuntimeWarning, stacklevel=2)
+            prepared = prepared._replace(tri=None)
+    return prepared
 
 
-_prepare_jit = jax.jit(_prepare, static_argnums=2)
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _prepare_jit(sites, active, out_of_hull, capacity):
+    prepared = _prepare(sites, active, out_of_hull)
+    return prepared._replace(tri=discover(prepared.ss, capacity)) if capacity else prepared
 
 
 def query_info(prepared: Prepared, x, *, chunk: int = 1024):
@@ -222,7 +278,9 @@ def _query_info(prepared, x, chunk):
 
 def query(prepared: Prepared, x, *, chunk: int = 1024):
     """Memberships (..., K) of queries ``x`` (..., n) in a rule base made ready by
-    :func:`prepare`: :func:`membership`'s, bit for bit, without rebuilding per call."""
+    :func:`prepare`: :func:`membership`'s simplices, found by walking the prepared
+    triangulation, without rebuilding per call. :class:`Info`'s ``pivots`` then counts the
+    walk's steps (the LP's pivots for a query the walk could not place)."""
     return query_info(prepared, x, chunk=chunk)[0]
 
 
