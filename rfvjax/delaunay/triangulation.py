@@ -235,9 +235,11 @@ def _walk(ss: SiteSet, tri: Triangulation, start, x):
 
     r0, out0 = weights(start)
     s, steps, _, out = jax.lax.while_loop(cond, body, (start, jnp.zeros((), jnp.int32), r0, out0))
+    # Accepted by the LP's own tests: primal feasible (above) and dual feasible (exact prices);
+    # a walk that stepped off the known cells (s < 0) is not, whatever cell 0 says.
+    known = s >= 0
     s = jnp.maximum(s, 0)
-    # Accepted by the LP's own tests: primal feasible (above) and dual feasible (exact prices).
-    return s, (steps < MAX_WALK) & ~out & tri.optimal[s], steps
+    return s, known & (steps < MAX_WALK) & ~out & tri.optimal[s], steps
 
 
 def locate(ss: SiteSet, tri: Triangulation, x):
