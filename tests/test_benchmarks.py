@@ -9,12 +9,18 @@ from benchmarks._record import record, report, table
 @pytest.mark.slow
 def test_benchmark_smoke(tmp_path):
     header, rows, meta = bench_membership.run(K=8, n=2, Q=300, P=2, T=64, repeats=1, scales=((8, 3),))
-    assert [r[0] for r in rows] == ["(a) cold, 1 site set", "(b) warm rollouts", "(c) prepared: preparation",
-                                    "(c) prepared: queries", "(a') cold, vmap over single queries",
-                                    "(d) cube-wide, large-simplex rule", "(e) cold, K=8 n=3"]
+    names = [r[0] for r in rows]
+    assert names == ["(a) cold, 1 site set", "(b) warm rollouts", "(c) prepared: preparation",
+                     "(c) prepared: queries", "(c0) prepared without triangulation: queries",
+                     "(c') prepared, vmap over single queries", "(a') cold, vmap over single queries",
+                     "(d) cube-wide, large-simplex rule", "(d') cube-wide, prepared: preparation",
+                     "(d') cube-wide, prepared: queries", "(e) cold, K=8 n=3", "(e') prepared, K=8 n=3"]
     assert all(len(r) == len(header) for r in rows)
-    for r in [rows[0]] + rows[3:]:  # every query row agrees with its scipy reference (float32)
-        assert r[-1].startswith("max |") and float(r[-1].split(";")[0].split()[-1]) < 1e-4
+    checked = [r for r in rows if r[-1].startswith("max |")]
+    # Every query row with a scipy reference agrees with it (float32).
+    assert [r[0] for r in checked] == [n for i, n in enumerate(names) if i in (0, 3, 6, 7, 9, 10, 11)]
+    for r in checked:
+        assert float(r[-1].split(";")[0].split()[-1]) < 1e-4
     path = tmp_path / "RESULTS.md"
     record("smoke", table(header, rows), meta, path=path)
     text = path.read_text()
