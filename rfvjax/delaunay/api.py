@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.delaunay.anchors import Anchors, build_anchors, solve_chunk
+from rfvjax.delaunay.compaction import compact_round
 from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, SiteSet, build, check_out_of_hull
 from rfvjax.delaunay.readout import basis_memberships, refined_xB
 from rfvjax.delaunay.simplex import solve_primal
@@ -86,18 +87,17 @@ def _search_impl(prepared: Prepared, flat, chunk) -> _Found:
         # gathered into a small LP batch; many, the whole chunk. One branch per chunk.
         F = max(2, qs.shape[0] // 16)
 
-        def keep(w, s, where):
-            return jnp.where(where.reshape((-1,) + (1,) * (w.ndim - 1)), s, w)
+        def redo(lanes, idx=None):
+            # The LP's answer where the walk failed; lanes pulled in to fill a batch keep theirs.
+            w, q = lanes
+            fix = ~w.converged  # the walk's flag: found
+            return jax.tree.map(lambda a, b: jnp.where(fix.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), w, lp(q)), q
 
         def few():
-            idx = jnp.argsort(found)[:F]  # stable: failed lanes first
-            sub = lp(qs[idx])
-            return jax.tree.map(lambda w, s: w.at[idx].set(keep(w[idx], s, ~found[idx])), walked, sub)
-
-        def every():
-            return jax.tree.map(lambda w, s: keep(w, s, ~found), walked, lp(qs))
+            return compact_round((walked, qs), ~found, F, redo)[0]
 
         failed = jnp.sum(~found)
+        every = lambda: redo((walked, qs))[0]  # noqa: E731
         return jax.lax.switch(jnp.minimum(failed, 1) + (failed > F), [lambda: walked, few, every])
 
     solve = lp if tri is None else walk

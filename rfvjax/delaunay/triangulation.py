@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rfvjax.delaunay.basis import clean_prices, dual_feasible, inverse, is_basic, lex_argmin, lex_clamp
+from rfvjax.delaunay.basis import dual_feasible, is_basic, lex_argmin, lex_clamp, refactor
 from rfvjax.delaunay.lp import SiteSet, rhs, tolerances
 from rfvjax.delaunay.simplex import solve_primal
 from rfvjax.ordered import matmul, matvec
@@ -83,17 +83,14 @@ def _hash_table(N: int) -> np.ndarray:
     return np.random.default_rng(20051).integers(0, 2**32, size=N, dtype=np.uint64).astype(np.uint32)
 
 
-def _prices(ss: SiteSet, basis, Binv):
-    return clean_prices(ss, basis, ss.C - matmul(matmul(ss.C[:, basis], Binv), ss.A))
-
-
-def _neighbours(ss: SiteSet, basis, Binv):
-    """The cell across each facet of cell ``basis``: (n+1, n+1) bases and (n+1,) found flags."""
+def _neighbours(ss: SiteSet, basis, Binv, D):
+    """The cell across each facet of cell ``basis`` (exact prices ``D``): (n+1, n+1) bases and
+    (n+1,) found flags."""
     N = ss.A.shape[1]
     m = basis.shape[0]
     _, piv_tol, tols = tolerances(ss.A.dtype)
     T = matmul(Binv, ss.A)
-    D = lex_clamp(_prices(ss, basis, Binv), tols)
+    D = lex_clamp(D, tols)
     free = ss.allowed & ~is_basic(basis, N)
 
     def across(r):
@@ -115,7 +112,8 @@ def discover(ss: SiteSet, capacity: int) -> Triangulation:
     prefixes = sorted({min(S, 2**k) for k in range(9, max(10, int(np.ceil(np.log2(S))) + 1))})
     H = jnp.asarray(_hash_table(N))
     dtype = ss.A.dtype
-    seed = solve_primal(ss, jnp.full((n,), 0.5, dtype))
+    centre = jnp.full((n,), 0.5, dtype)
+    seed = solve_primal(ss, centre)
     seed_basis = seed.basis.astype(jnp.int32)
 
     def key(bs):
@@ -123,9 +121,6 @@ def discover(ss: SiteSet, capacity: int) -> Triangulation:
 
     h0, k0 = key(seed_basis)
     tols = tolerances(dtype)[2]
-
-    def optimal(bs, Bi):
-        return dual_feasible(ss, _prices(ss, bs, Bi), tols)
 
     tab = dict(
         basis=jnp.zeros((S, m), jnp.int32).at[0].set(seed_basis),
@@ -149,9 +144,10 @@ def discover(ss: SiteSet, capacity: int) -> Triangulation:
         # A cell's inverse and dual test are computed when it is expanded (once), not when it
         # is found (once per facet: up to n + 1 times).
         basis_rows = tab["basis"][rows_c]
-        Binv_rows = jax.vmap(lambda bs: inverse(ss.A[:, bs]))(basis_rows)
-        optimal_rows = jax.vmap(optimal)(basis_rows, Binv_rows)
-        cand, found = jax.vmap(lambda bs, Bi: _neighbours(ss, bs, Bi))(basis_rows, Binv_rows)
+        st = jax.vmap(lambda bs: refactor(ss, bs, centre))(basis_rows)  # its weights go unused
+        Binv_rows = st.Binv
+        optimal_rows = jax.vmap(lambda D: dual_feasible(ss, D, tols))(st.D)
+        cand, found = jax.vmap(lambda bs, Bi, D: _neighbours(ss, bs, Bi, D))(basis_rows, Binv_rows, st.D)
         cand = cand.reshape(R * m, m)
         # A cell whose exact prices fail the dual test is not a cell of the triangulation (a ratio
         # test decided by rounding, or a dual-degenerate tie): it is kept as a dead end, never
