@@ -331,6 +331,22 @@ def test_warm_start_equals_cold_start():
     assert float(np.mean(info.pivots)) < 1.0  # the point of warm starts
 
 
+def test_warm_trajectory_in_float64_matches_scipy():
+    """membership_trajectory under jax_enable_x64 (its loop counter once turned int64 there and
+    the call raised): float64 memberships along a path, against scipy's barycentric weights."""
+    rng = np.random.default_rng(5)
+    sites = rng.random((9, 2))
+    ends = rng.dirichlet(np.ones(9), size=2) @ sites  # inside the hull, where scipy's weights apply
+    t = np.linspace(0.0, 1.0, 70)[:, None]
+    xs = ends[0] * (1 - t) + ends[1] * t
+    with jax.enable_x64(True):
+        mu, info = membership_trajectory(jnp.asarray(sites), jnp.ones(9, bool), jnp.asarray(xs), block=8,
+                                         out_of_hull="least-virtual")
+        assert mu.dtype == jnp.float64
+    assert bool(np.all(info.converged)) and int(np.sum(np.asarray(info.pivots))) > 0
+    np.testing.assert_allclose(np.asarray(mu), scipy_membership(sites, xs)[0], atol=1e-9)
+
+
 @pytest.mark.parametrize("rule", delaunay.OUT_OF_HULL)
 def test_a_dual_solve_ending_on_a_non_delaunay_simplex_is_not_converged(rule):
     """Primal feasible is not optimal. Rounding at the ratio test's tolerances can walk a long

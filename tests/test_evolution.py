@@ -248,6 +248,23 @@ def test_determinism_and_no_recompile(caplog):
     assert not np.array_equal(np.asarray(a.population.sites), np.asarray(c.population.sites))
 
 
+def test_a_float64_ga_runs_under_x64():
+    """default_params(float64) under jax_enable_x64: the population takes the parameters'
+    dtype (it was float32 and turned float64 in the first generation, which the scan refused)."""
+    spec = ControllerSpec(n_inputs=1, n_outputs=1, n_internal=0, capacity=4)
+    cfg = GAConfig(spec=spec, pop_size=4, init_rules=(2, 4))
+    xs = jnp.linspace(0.0, 1.0, 5)[:, None]
+
+    def fit(pop):
+        err = lambda ind: _static_output(ind, xs.astype(ind.sites.dtype))[:, 0] - 0.5  # noqa: E731
+        return jax.vmap(lambda ind: ordered.fmean(err(ind) ** 2))(pop)
+
+    with jax.enable_x64(True):
+        state, hist = evolve(0, fit, cfg, default_params(jnp.float64), generations=2, chunk=2, progress=False)
+        assert state.population.sites.dtype == state.population.coeffs.dtype == state.fitness.dtype == jnp.float64
+    assert np.all(np.isfinite(np.asarray(state.fitness)))
+
+
 @pytest.mark.slow
 def test_batched_runs_sharded_equal_unsharded():
     assert jax.device_count() == 2  # conftest forces two host devices

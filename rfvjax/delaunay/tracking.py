@@ -50,7 +50,7 @@ def track(ss: SiteSet, st: LPState, xs: jax.Array, block: int = 32):
             st, t0, bases, Binvs, conv, piv = c
             xB_all = matvec(st.Binv[None], b_all)  # (R, n+1)
             bad = jnp.any(xB_all < -feas_tol, axis=1) & (steps >= t0)
-            t_bad = jnp.where(jnp.any(bad), jnp.argmax(bad), R)
+            t_bad = jnp.where(jnp.any(bad), jnp.argmax(bad), R).astype(jnp.int32)  # int64 under jax_enable_x64
             keep = (steps >= t0) & (steps < t_bad)
             bases = jnp.where(keep[:, None], st.basis, bases)
             Binvs = jnp.where(keep[:, None, None], st.Binv, Binvs)

@@ -105,7 +105,10 @@ def init(key, config: GAConfig, params: GAParams, apriori: Controller | None = N
     kn, kc = jax.random.split(key)
     lo, hi = config.init_rules
     n_rules = jax.random.randint(kn, (P,), lo, hi + 1)
-    pop = jax.vmap(lambda k, r: ops.random_controller(k, spec, params.ops, r))(jax.random.split(kc, P), n_rules)
+    # The population takes the parameters' dtype (float64 ones under jax_enable_x64 would
+    # otherwise mutate a float32 population into float64 and break the generation loop).
+    dt = jnp.asarray(params.ops.init_coeff_scale).dtype
+    pop = jax.vmap(lambda k, r: ops.random_controller(k, spec, params.ops, r, dt))(jax.random.split(kc, P), n_rules)
     if apriori is not None:
         F = int(jnp.sum(apriori.active))
         if F + lo > spec.capacity:
