@@ -348,6 +348,33 @@ def test_warm_trajectory_in_float64_matches_scipy():
 
 
 @pytest.mark.parametrize("rule", delaunay.OUT_OF_HULL)
+def test_a_cold_solve_from_a_precomputed_start_is_the_same_bits(rule):
+    """solve_primal / primal_fallback from virtual_start(ss) computed once (what the warm
+    tracker hoists out of its loop) give every field of the solve from scratch, bit for bit,
+    under vmap over site sets and with the fallback on and off."""
+    from rfvjax.delaunay import simplex
+
+    rng = np.random.default_rng(11)
+    sites = jnp.asarray(rng.random((4, 10, 3)), jnp.float32)
+    active = jnp.asarray(rng.random((4, 10)) < 0.8)
+    x = jnp.asarray(rng.random((4, 3)), jnp.float32)
+
+    def both(s, a, q):
+        ss = delaunay.build(s, a, rule)
+        start = simplex.virtual_start(ss)
+        warm = simplex.solve_dual(ss, simplex.solve_primal(ss, s[0]), q)
+        failed = warm._replace(converged=jnp.zeros((), bool))
+        return ((simplex.solve_primal(ss, q), simplex.primal_fallback(ss, failed, q), simplex.recover(ss, warm, q)),
+                (simplex.solve_primal(ss, q, start=start), simplex.primal_fallback(ss, failed, q, start),
+                 simplex.recover(ss, warm, q, start)))
+
+    fresh, hoisted = jax.jit(jax.vmap(both))(sites, active, x)
+    for a, b in zip(jax.tree.leaves(fresh), jax.tree.leaves(hoisted)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(np.sum(np.asarray(fresh[0].pivots))) > 0  # real solves, not the start returned
+
+
+@pytest.mark.parametrize("rule", delaunay.OUT_OF_HULL)
 def test_a_dual_solve_ending_on_a_non_delaunay_simplex_is_not_converged(rule):
     """Primal feasible is not optimal. Rounding at the ratio test's tolerances can walk a long
     dual path onto a simplex that contains x but is not Delaunay's (seen from anchors with
@@ -601,7 +628,7 @@ d = np.load(sys.argv[1])
 sites, active, xs = (jnp.asarray(d[k]) for k in ("sites", "active", "xs"))
 cold = np.asarray(membership(sites, active, xs))
 warm, info = membership_trajectory(sites, active, xs)
-tracking.recover = lambda ss, st, x: st  # the solver as it was: no second chance
+tracking.recover = lambda ss, st, x, start=None: st  # the solver as it was: no second chance
 
 
 @jax.jit

@@ -13,24 +13,43 @@ from rfvjax.delaunay.compaction import sized_rounds, take
 from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances
 from rfvjax.ordered import matvec, vecmat
 
-__all__ = ["solve_primal", "solve_dual", "solve_dual_batch", "primal_fallback", "recover", "recover_batch"]
+__all__ = ["virtual_start", "solve_primal", "solve_dual", "solve_dual_batch", "primal_fallback", "recover",
+           "recover_batch"]
 
 def _basic_mask(st: LPState, N: int):
     return is_basic(st.basis, N)
 
 
-def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200, enabled=True) -> LPState:
+def virtual_start(ss: SiteSet) -> LPState:
+    """The all-virtual basis, refactored: where :func:`solve_primal` starts for every query.
+
+    Its inverse and prices do not depend on the query (only its weights do), so a loop that
+    may fall back to a cold solve at every step computes this once, outside the loop, and
+    passes it as ``start``: under vmap the fallback is a select, and refactoring the start
+    was most of its cost at every step. The weights ``xB`` here are the origin's.
+    """
+    return refactor(ss, _virtual_basis(ss), jnp.zeros((ss.A.shape[0] - 1,), ss.A.dtype))
+
+
+def _virtual_basis(ss: SiteSet):
+    n, K = ss.A.shape[0] - 1, ss.rep.shape[0]
+    return jnp.arange(K, K + n + 1, dtype=jnp.int32)
+
+
+def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200, enabled=True,
+                 start: LPState | None = None) -> LPState:
     """Cold solve from the all-virtual basis (always primal feasible for x in the cube).
 
     ``enabled=False`` (a traced bool is fine) returns the starting basis without pivoting: under
     vmap this makes the solver a fallback that costs nothing on lanes that do not need it.
+    ``start``, :func:`virtual_start` of ``ss`` computed once, saves refactoring it: the result
+    is the same, bit for bit (the same inverse and prices; the weights are ``refactor``'s own
+    product).
     """
-    n = ss.A.shape[0] - 1
-    K = ss.rep.shape[0]
     N = ss.A.shape[1]
     feas_tol, piv_tol, tols = tolerances(ss.A.dtype)
     b = rhs(x)
-    st0 = refactor(ss, jnp.arange(K, K + n + 1, dtype=jnp.int32), x)
+    st0 = refactor(ss, _virtual_basis(ss), x) if start is None else start._replace(xB=matvec(start.Binv, b))
 
     def entering(st, bland):
         ok = ss.allowed & ~_basic_mask(st, N)
@@ -182,15 +201,15 @@ def solve_dual_batch(ss: SiteSet, st: LPState, x: jax.Array, first_cap: int = 0,
     return jax.vmap(_dual_result)(ss, c)
 
 
-def primal_fallback(ss: SiteSet, st: LPState, x) -> LPState:
+def primal_fallback(ss: SiteSet, st: LPState, x, start: LPState | None = None) -> LPState:
     """Last resort for a lane the dual method could not finish: the primal method from scratch
-    where ``st`` did not converge (``st`` itself where it did)."""
-    cold = solve_primal(ss, x, enabled=~st.converged)
+    where ``st`` did not converge (``st`` itself where it did). ``start``: see :func:`solve_primal`."""
+    cold = solve_primal(ss, x, enabled=~st.converged, start=start)
     out = jax.tree.map(lambda c, d: jnp.where(st.converged, d, c), cold, st)
     return out._replace(pivots=jnp.where(st.converged, st.pivots, st.pivots + cold.pivots))
 
 
-def recover(ss: SiteSet, st: LPState, x) -> LPState:
+def recover(ss: SiteSet, st: LPState, x, start: LPState | None = None) -> LPState:
     """A warm solve's result, redone cold (:func:`primal_fallback`) if it did not converge.
 
     In float32 a dual pivot can pass through a nearly singular basis (|pivot| near the pivot
@@ -200,7 +219,7 @@ def recover(ss: SiteSet, st: LPState, x) -> LPState:
     (tests/data/warm_nan_case.npz); a cold solve of the same query is fine. Converged lanes are
     returned unchanged, bit for bit.
     """
-    return jax.lax.cond(st.converged, lambda: st, lambda: primal_fallback(ss, st, x))
+    return jax.lax.cond(st.converged, lambda: st, lambda: primal_fallback(ss, st, x, start))
 
 
 def recover_batch(ss: SiteSet, st: LPState, x, *, shared_sites: bool = False) -> LPState:

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 from rfvjax.delaunay.basis import refactor
 from rfvjax.delaunay.lp import Info, LPState, SiteSet, rhs, tolerances
 from rfvjax.delaunay.readout import basis_memberships
-from rfvjax.delaunay.simplex import recover, solve_dual
+from rfvjax.delaunay.simplex import recover, solve_dual, virtual_start
 from rfvjax.ordered import matvec
 
 __all__ = ["track"]
@@ -38,6 +38,7 @@ def track(ss: SiteSet, st: LPState, xs: jax.Array, block: int = 32):
     xs_p = jnp.concatenate([xs, jnp.broadcast_to(xs[-1:], (pad, n))]) if pad else xs
     feas_tol = tolerances(ss.A.dtype)[0]
     steps = jnp.arange(R)
+    start = virtual_start(ss)  # the cold fallback's start, once: under vmap it runs at every basis change
 
     def one_block(st, xb):
         st = refactor(ss, st.basis, xb[0])
@@ -55,7 +56,7 @@ def track(ss: SiteSet, st: LPState, xs: jax.Array, block: int = 32):
             bases = jnp.where(keep[:, None], st.basis, bases)
             Binvs = jnp.where(keep[:, None, None], st.Binv, Binvs)
             tb = jnp.minimum(t_bad, R - 1)
-            new = recover(ss, solve_dual(ss, st, xb[tb]), xb[tb])  # cold where the warm solve failed
+            new = recover(ss, solve_dual(ss, st, xb[tb]), xb[tb], start)  # cold where the warm solve failed
             hit = (steps == tb) & (t_bad < R)
             bases = jnp.where(hit[:, None], new.basis, bases)
             Binvs = jnp.where(hit[:, None, None], new.Binv, Binvs)
