@@ -429,6 +429,19 @@ def test_batched_compacted_solve_equals_per_lane_solve(jump):
         assert piv.max() > 10 if jump == 1.0 else (0 < piv.mean() < 1.5)
 
 
+_flagged_first = jax.jit(lambda f, M: delaunay.compaction.flagged_first(f, M), static_argnums=1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(flags=hnp.arrays(bool, st.integers(1, 70)), frac=st.floats(0.0, 1.0))
+def test_flagged_first_is_a_stable_argsort_of_the_flags(flags, frac):
+    """The compaction rounds' gather order, from ranks and a scatter: exactly numpy's stable
+    argsort of ~flags (flagged lanes in order, then the rest in order), cut to M."""
+    M = max(1, int(round(frac * flags.size)))
+    np.testing.assert_array_equal(np.asarray(_flagged_first(jnp.asarray(flags), M)),
+                                  np.argsort(~flags, kind="stable")[:M])
+
+
 def test_sized_rounds_give_each_lane_its_caps_until_done():
     """Toy lanes needing w steps each: every lane does exactly w, in as many rounds as the cap
     schedule says, whichever batch size each round picked (here 32, 16, 8, then 4 of 64 lanes)."""

@@ -6,17 +6,32 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["take", "compact_round", "finish_lanes", "sized_rounds"]
+__all__ = ["take", "flagged_first", "compact_round", "finish_lanes", "sized_rounds"]
 
 def take(tree, idx):
     return jax.tree.map(lambda a: a[idx], tree)
+
+
+def flagged_first(flags, M: int):
+    """``jnp.argsort(~flags)[:M]``, exactly: the flagged lanes in order, then the others in order,
+    the first M of them.
+
+    From ranks and a scatter instead of a sort: XLA:CPU sorts through a comparator callback,
+    ~15-20 us for 200 lanes and ~100 us for 1,000, against ~4 and ~11 us this way, and a closed
+    loop gathers lanes in every compaction round of every step.
+    """
+    B = flags.shape[0]
+    lanes = jnp.arange(B, dtype=jnp.int32)
+    upto = jnp.cumsum(flags, dtype=jnp.int32)  # flagged lanes up to and including each lane
+    rank = jnp.where(flags, upto - 1, upto[-1] + lanes - upto)  # a permutation of the lanes
+    return jnp.zeros((B,), jnp.int32).at[rank].set(lanes, unique_indices=True)[:M]
 
 
 def compact_round(tree, todo, M: int, run):
     """``run(lanes, idx)`` on a batch of M lanes, the unfinished (``todo``) ones first, scattered
     back. Lanes pulled in only to fill the batch are finished, so ``run`` leaves them as they are
     (a resumable solver's loop does not start for them)."""
-    idx = jnp.argsort(~todo)[:M]  # stable: unfinished lanes in order
+    idx = flagged_first(todo, M)  # unfinished lanes in order
     return jax.tree.map(lambda a, b: a.at[idx].set(b), tree, run(take(tree, idx), idx))
 
 

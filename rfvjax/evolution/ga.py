@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from rfvjax.controller import Controller, ControllerSpec
+from rfvjax.delaunay.compaction import flagged_first
 from rfvjax.evolution import operators as ops
 from rfvjax.ordered import fmean, fsum
 
@@ -178,7 +179,7 @@ def _add_some(key, kids, want, spec):
     """
     n = want.shape[0]
     M = max(1, n // 4)
-    idx = jnp.argsort(~want)[:M]  # kids that want an addition first (stable: in order)
+    idx = flagged_first(want, M)  # kids that want an addition first, in order
     sub = jax.tree.map(lambda a: a[idx], kids)
     keys, wanted = jax.random.split(key, n)[idx], want[idx]
 
