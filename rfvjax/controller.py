@@ -36,7 +36,7 @@ from rfvjax import delaunay
 from rfvjax.ordered import first, matvec, twice, vecmat
 
 __all__ = ["ControllerSpec", "Controller", "InferenceState", "prepare", "init_state", "step", "refresh", "closed_loop",
-           "population_closed_loop", "rollout", "empty", "normalize_inputs"]
+           "population_closed_loop", "population_outcome", "rollout", "empty", "normalize_inputs"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,6 +172,57 @@ def refresh(spec: ControllerSpec, ss: delaunay.SiteSet, state: InferenceState, x
     return state._replace(lp=delaunay.refactor(ss, state.lp.basis, I))
 
 
+def _prepared(spec: ControllerSpec, pop: Controller, observe, env0, h0):
+    """What a population's closed loop starts from: (site sets, grouped coefficients, the
+    batched observation, the first step's inference state), all with leading axis B."""
+    B, dt = pop.sites.shape[0], pop.sites.dtype
+    ss = jax.vmap(lambda c: prepare(spec, c))(pop)
+    G = jax.vmap(delaunay.grouped)(ss, pop.coeffs)
+    obs = jax.vmap(lambda env: jnp.asarray(observe(env), dt))
+    h0 = jnp.zeros((B, spec.n_internal), dt) if h0 is None else jnp.broadcast_to(jnp.asarray(h0, dt),
+                                                                                (B, spec.n_internal))
+    state = jax.vmap(lambda c, s, x, h: init_state(spec, c, s, x, h))(pop, ss, obs(env0), h0)
+    return ss, G, obs, state
+
+
+def _block(spec: ControllerSpec, obs, advance, compact: bool, ss, G, carry, length: int):
+    """``length`` closed-loop steps of a batch after refreshing its warm-start bases: one
+    ``lax.scan``. Returns ((env, state), per-step (records, h, converged)), time-major."""
+    solve = delaunay.solve_dual_batch if compact else jax.vmap(delaunay.solve_dual)
+    norm = jax.vmap(lambda x, h: normalize_inputs(spec, x, h))
+
+    def one(carry, _):
+        env, state = carry
+        I = norm(obs(env), state.h)
+        # The basis search is discrete: gradients flow through the weights alone.
+        J = jax.lax.stop_gradient(I)
+        lp = delaunay.recover_batch(ss, solve(ss, state.lp, J), J)  # cold where a warm solve failed
+        y, h = jax.vmap(lambda g, s, l, i: _outputs(spec, g, s, l, i))(G, ss, lp, I)
+        env, rec = jax.vmap(advance)(env, y)
+        return (env, InferenceState(h, lp)), (rec, h, lp.converged)
+
+    env, state = carry
+    x = obs(env)
+    state = jax.vmap(lambda s, st, xx: refresh(spec, s, st, xx))(ss, state, x)
+    return jax.lax.scan(one, (env, state), None, length=length)
+
+
+def _blocks(spec: ControllerSpec, T: int, run, carry):
+    """``run(carry, length)`` over T steps in blocks of ``spec.refactor_every`` (the warm-start
+    bases are rebuilt at each block's start, which bounds the drift of the updated inverse).
+    Returns (carry, per-step outputs (T, ...) or None where ``run`` gives none)."""
+    R = max(1, min(spec.refactor_every, T))
+    full, rest = divmod(T, R)
+    carry, outs = jax.lax.scan(lambda c, _: run(c, R), carry, None, length=full)
+    if outs is not None:
+        outs = jax.tree.map(lambda a: a.reshape((full * R,) + a.shape[2:]), outs)
+    if rest:
+        carry, tail = run(carry, rest)
+        if outs is not None:
+            outs = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outs, tail)
+    return carry, outs
+
+
 def population_closed_loop(spec: ControllerSpec, pop: Controller, observe, advance, env0, T: int,
                            h0: jax.Array | None = None, *, compact: bool = True):
     """Runs a population of controllers (leading axis B), each in a loop with its own
@@ -192,47 +243,61 @@ def population_closed_loop(spec: ControllerSpec, pop: Controller, observe, advan
     """
     if T < 1:
         raise ValueError(f"T must be >= 1, got {T}")
-    B, dt = pop.sites.shape[0], pop.sites.dtype
+    B = pop.sites.shape[0]
     if B == 1:
         # XLA squeezes a batch of one away and fuses the loop differently, and fused multiply-
         # adds then round differently: a lone controller runs as two identical ones, so that
         # its results are bit for bit those it gets in any batch.
-        h0 = None if h0 is None else twice(jnp.broadcast_to(jnp.asarray(h0, dt), (1, spec.n_internal)))
+        h0 = None if h0 is None else twice(jnp.broadcast_to(jnp.asarray(h0, pop.sites.dtype), (1, spec.n_internal)))
         return first(population_closed_loop(spec, twice(pop), observe, advance, twice(env0), T, h0, compact=compact))
-    ss = jax.vmap(lambda c: prepare(spec, c))(pop)
-    G = jax.vmap(delaunay.grouped)(ss, pop.coeffs)
-    obs = jax.vmap(lambda env: jnp.asarray(observe(env), dt))
-    h0 = jnp.zeros((B, spec.n_internal), dt) if h0 is None else jnp.broadcast_to(jnp.asarray(h0, dt),
-                                                                                (B, spec.n_internal))
-    state = jax.vmap(lambda c, s, x, h: init_state(spec, c, s, x, h))(pop, ss, obs(env0), h0)
-    solve = delaunay.solve_dual_batch if compact else jax.vmap(delaunay.solve_dual)
-    norm = jax.vmap(lambda x, h: normalize_inputs(spec, x, h))
-
-    def one(carry, _):
-        env, state = carry
-        I = norm(obs(env), state.h)
-        # The basis search is discrete: gradients flow through the weights alone.
-        J = jax.lax.stop_gradient(I)
-        lp = delaunay.recover_batch(ss, solve(ss, state.lp, J), J)  # cold where a warm solve failed
-        y, h = jax.vmap(lambda g, s, l, i: _outputs(spec, g, s, l, i))(G, ss, lp, I)
-        env, rec = jax.vmap(advance)(env, y)
-        return (env, InferenceState(h, lp)), (rec, h, lp.converged)
-
-    def block(carry, length):
-        env, state = carry
-        x = obs(env)
-        state = jax.vmap(lambda s, st, xx: refresh(spec, s, st, xx))(ss, state, x)
-        return jax.lax.scan(one, (env, state), None, length=length)
-
-    R = max(1, min(spec.refactor_every, T))
-    full, rest = divmod(T, R)
-    carry, outs = jax.lax.scan(lambda c, _: block(c, R), (env0, state), None, length=full)
-    outs = jax.tree.map(lambda a: a.reshape((full * R,) + a.shape[2:]), outs)
-    if rest:
-        carry, tail = block(carry, rest)
-        outs = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outs, tail)
+    ss, G, obs, state = _prepared(spec, pop, observe, env0, h0)
+    carry, outs = _blocks(spec, T, lambda c, n: _block(spec, obs, advance, compact, ss, G, c, n), (env0, state))
     recs, hs, conv = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), outs)  # time-major -> batch-major
     return carry[0], recs, hs.reshape((B, T, spec.n_internal)), conv
+
+
+def population_outcome(spec: ControllerSpec, pop: Controller, observe, advance, env0, T: int,
+                       h0: jax.Array | None = None, *, done, catch_up):
+    """The final environments of :func:`population_closed_loop`, without the blocks in which
+    every lane's remaining steps are known in advance.
+
+    ``done(env)`` (one lane, () bool) says that a lane's remaining steps change what the caller
+    reads of its environment only in a way ``catch_up(env, k)`` reproduces for k more steps (a
+    robot that has bumped, or arrived and is only credited from then on); once true it must
+    stay true. A block of ``spec.refactor_every`` steps runs, for the whole batch, only if some
+    lane is not done at its start; each lane counts the steps it was run, and ``catch_up`` gets
+    the rest. So a population whose trials all end early (Table 3's rules alone hit J1's wall
+    at step 30) costs a block or two instead of the whole trial.
+
+    The blocks that run are :func:`population_closed_loop`'s, the same ops on the same batch,
+    so every lane's bits are the same. Gathering the live lanes into smaller batches was
+    measured too: it cost 28% on a population whose lanes are mostly live, and is not done
+    (``benchmarks/RESULTS.md``). Records, internal traces and convergence flags are not produced.
+
+    Returns:
+      the final env (leading axis B): that of :func:`population_closed_loop` in every leaf the
+      caller's ``catch_up`` maintains.
+    """
+    if T < 1:
+        raise ValueError(f"T must be >= 1, got {T}")
+    B = pop.sites.shape[0]
+    if B == 1:  # as in population_closed_loop: a lone lane runs as two
+        h0 = None if h0 is None else twice(jnp.broadcast_to(jnp.asarray(h0, pop.sites.dtype), (1, spec.n_internal)))
+        return first(population_outcome(spec, twice(pop), observe, advance, twice(env0), T, h0, done=done,
+                                        catch_up=catch_up))
+    ss, G, obs, state = _prepared(spec, pop, observe, env0, h0)
+
+    def run(carry, length):
+        env, state, ran = carry
+
+        def block():
+            env2, state2 = _block(spec, obs, advance, True, ss, G, (env, state), length)[0]
+            return env2, state2, ran + length
+
+        return jax.lax.cond(jnp.all(jax.vmap(done)(env)), lambda: carry, block), None
+
+    (env, _, ran), _ = _blocks(spec, T, run, (env0, state, jnp.zeros((), jnp.int32)))
+    return jax.vmap(catch_up, in_axes=(0, None))(env, T - ran)
 
 
 def closed_loop(spec: ControllerSpec, ctrl: Controller, observe, advance, env0, T: int, h0: jax.Array | None = None):

@@ -205,3 +205,79 @@ def test_step_loop_equals_rollout_and_closed_loop():
                                                        jnp.zeros((), jnp.int32), T, h0))(ctrl)
     np.testing.assert_array_equal(np.asarray(ys_c).reshape(T, 1), np.asarray(ys_r))
     np.testing.assert_array_equal(np.asarray(hs_c), np.asarray(hs_r))
+
+
+# --- population_outcome: lanes that are done stop being stepped --------------------------------
+
+_OUT_SPEC = C.ControllerSpec(n_inputs=2, n_outputs=1, n_internal=1, capacity=12, refactor_every=8)
+
+
+def _toy_loop():
+    """A 1-D walker per lane: inputs (position, speed), its step moves by the output. Leaving
+    [0.1, 0.9] below ends the trial (a bump: no more credit), above it too (arrival: 1 per step
+    from then on): the two ways a Khepera trial ends."""
+
+    def observe(env):
+        return jnp.stack([env["pos"], env["v"]])
+
+    def advance(env, y):
+        v = jnp.clip(y[0], -1.0, 1.0) * 0.05
+        pos = env["pos"] + v
+        arrived = env["arrived"] | (env["alive"] & (pos > 0.9))
+        alive = env["alive"] & ~((pos < 0.1) & ~arrived)
+        term = jnp.where(arrived, 1.0, jnp.abs(v) * 7.3)
+        acc = env["acc"] + jnp.where(env["alive"], term, 0.0)
+        return {"pos": pos, "v": v, "alive": alive, "arrived": arrived, "acc": acc}, ()
+
+    def done(env):
+        return ~env["alive"] | env["arrived"]
+
+    def catch_up(env, k):
+        credit = env["alive"] & env["arrived"]
+        return {**env, "acc": jax.lax.fori_loop(0, k, lambda i, a: jnp.where(credit, a + 1.0, a), env["acc"])}
+
+    return observe, advance, done, catch_up
+
+
+def test_population_outcome_equals_the_full_loop_bit_for_bit():
+    observe, advance, done, catch_up = _toy_loop()
+    rng = np.random.default_rng(11)
+    B, T = 12, 45  # five blocks of 8 and a remainder of 5
+    pops = [C.Controller(*(jnp.stack(a) for a in zip(*[_random_controller(rng, n_rules=9 + i % 3)
+                                                          for i in range(B)]))) for _ in range(3)]
+    env0 = {"pos": jnp.asarray(rng.uniform(0.3, 0.7, B), jnp.float32), "v": jnp.zeros(B, jnp.float32),
+            "alive": jnp.ones(B, bool), "arrived": jnp.zeros(B, bool), "acc": jnp.zeros(B, jnp.float32)}
+    full = jax.jit(lambda p, e: C.population_closed_loop(_OUT_SPEC, p, observe, advance, e, T)[0])
+    out = jax.jit(lambda p, e: C.population_outcome(_OUT_SPEC, p, observe, advance, e, T, done=done,
+                                                    catch_up=catch_up))
+    # The last case starts every lane beside the exit (0.88) or the wall (0.12), driving towards
+    # it: every trial ends within the first block, half by arrival, and the rest is caught up.
+    towards = jnp.where(jnp.arange(B) % 2, 2.0, -2.0)[:, None]
+    cases = [(pops[0], env0), (pops[1], env0),
+             (pops[2]._replace(coeffs=pops[2].coeffs.at[:, :, 0, 0].set(towards)),
+              {**env0, "pos": jnp.where(jnp.arange(B) % 2, 0.88, 0.12).astype(jnp.float32)})]
+    for pop, e in cases:
+        a, b = full(pop, e), out(pop, e)
+        np.testing.assert_array_equal(np.asarray(a["acc"]), np.asarray(b["acc"]))
+        np.testing.assert_array_equal(np.asarray(a["alive"]), np.asarray(b["alive"]))
+    assert bool(np.all(done(a))) and 0 < int(np.sum(np.asarray(a["arrived"]))) < B
+
+
+def test_population_outcome_skips_the_blocks_where_every_trial_has_ended():
+    observe, advance, done, catch_up = _toy_loop()
+
+    def counting(env, y):
+        new, rec = advance(env, y)
+        return {**new, "steps": env["steps"] + 1}, rec
+
+    rng = np.random.default_rng(2)
+    B, T = 4, 40
+    pop = C.Controller(*(jnp.stack(a) for a in zip(*[_random_controller(rng) for _ in range(B)])))
+    env0 = {"pos": jnp.full(B, 0.5, jnp.float32), "v": jnp.zeros(B, jnp.float32), "alive": jnp.ones(B, bool),
+            "arrived": jnp.zeros(B, bool), "acc": jnp.zeros(B, jnp.float32), "steps": jnp.zeros(B, jnp.int32)}
+    run = jax.jit(lambda e: C.population_outcome(_OUT_SPEC, pop, observe, counting, e, T, done=done,
+                                                 catch_up=catch_up)["steps"])
+    # Every trial over before the start: nothing runs. One live lane: every lane runs with it.
+    assert np.asarray(run({**env0, "alive": jnp.zeros(B, bool)})).tolist() == [0] * B
+    one = np.asarray(run({**env0, "alive": jnp.asarray([False, False, True, False])}))
+    assert len(set(one.tolist())) == 1 and one[0] > 0 and one[0] % _OUT_SPEC.refactor_every in (0, T % 8)

@@ -514,3 +514,33 @@ def test_make_world_warns_when_jax_runs_without_rfvjax_settings(monkeypatch):
     monkeypatch.setattr(xla, "_LATE", True)  # as if configure() had come after jax started
     with pytest.warns(UserWarning, match=r"rfvjax\.xla\.configure\(\)"):
         sim.make_world(FAMILY[:1])
+
+
+@pytest.mark.slow
+def test_fitness_skips_ended_trials_with_the_same_bits():
+    # The GA's fitness (record=False) stops simulating once every trial has ended and credits an
+    # arrived robot's remaining steps itself; the recorded evaluation runs every step. Table 3's
+    # rules alone hit J1's wall by step 35, so of 150 steps the last two blocks are skipped.
+    # With the first scenario's target radius stretched over the start, that robot arrives at
+    # once, and its credit for the skipped steps is caught up.
+    from rfvjax import rules
+    from rfvjax.tasks import khepera as K
+
+    spec = sim.make_spec(capacity=16)
+    table3 = jax.tree.map(jnp.asarray, rules.load(K.apriori_path(), spec=spec)[1])
+    pop = jax.tree.map(lambda a: jnp.stack([a, a]), table3)
+    world = sim.make_world(PAPER[:2])
+    gap = np.linalg.norm(np.asarray(world.target) - np.asarray(world.start)[:, :2], axis=1)
+    radius2 = np.asarray(world.target_radius2).copy()
+    radius2[0] = (gap[0] + 0.01) ** 2
+    cfg = sim.TaskConfig(steps=150)
+    ended = []
+    for w in (world, world._replace(target_radius2=jnp.asarray(radius2, world.target_radius2.dtype))):
+        full, fast = sim.evaluate_jit(w, spec, pop, cfg, record=True), sim.evaluate_jit(w, spec, pop, cfg)
+        np.testing.assert_array_equal(np.asarray(full.per_scenario), np.asarray(fast.per_scenario))
+        np.testing.assert_array_equal(np.asarray(full.bumped), np.asarray(fast.bumped))
+        alive, arrived = np.asarray(full.trajectory["alive"]), np.asarray(full.trajectory["arrived"])
+        ended.append((~alive[:, :, 64] | arrived[:, :, 64], arrived[0, :, -1]))
+    # Table 3's trials have all ended by the second block, in bumps; then one by arrival.
+    assert ended[0][0].all() and not ended[0][1].any()
+    assert ended[1][0].all() and ended[1][1].tolist() == [True, False]

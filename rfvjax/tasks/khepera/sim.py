@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax import xla
-from rfvjax.controller import Controller, ControllerSpec, population_closed_loop
+from rfvjax.controller import Controller, ControllerSpec, population_closed_loop, population_outcome
 from rfvjax.ordered import first, fmean, fsum, twice
 from rfvjax.tasks.khepera import mjcf, robot
 from rfvjax.tasks.khepera.bound import fitness_bound  # re-exported: sim.fitness_bound is the public name
@@ -349,7 +349,19 @@ def _loop(world: World, config: TaskConfig, record: bool):
             rec = rec + (arrived,)
         return Env(d, env.sid, alive, acc, prox, lum, key, arrived), rec
 
-    return _observe, advance
+    def done(env: Env):
+        # What is left of a trial that has ended: nothing after a bump, a credit of 1 per step
+        # after arrival (parked at the target, it can no longer bump).
+        return ~env.alive | env.arrived if world.settings.arrival else ~env.alive
+
+    def catch_up(env: Env, k):
+        # The credits of k more steps of advance, added one at a time as advance adds them (a
+        # single + k would round differently). Only acc and alive are read after a trial.
+        credit = env.alive & env.arrived
+        acc = jax.lax.fori_loop(0, k, lambda i, a: jnp.where(credit, a + jnp.ones((), a.dtype), a), env.acc)
+        return env._replace(acc=acc)
+
+    return _observe, advance, done, catch_up
 
 
 def _observe(env: Env):
@@ -402,14 +414,23 @@ def evaluate(world: World, spec: ControllerSpec, pop: Controller, config: TaskCo
     rep = jax.tree.map(lambda a: jnp.repeat(a, E, axis=0), pop)
     sid = jnp.tile(jnp.arange(E, dtype=jnp.int32), P)
     env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(key, sid, E))
-    observe, advance = _loop(world, config, record)
+    observe, advance, done, catch_up = _loop(world, config, record)
     if record:
         # Inputs are recorded from the observation the controller acts on.
         def advance_rec(env, y):
             env2, rec = advance(env, y)
             return env2, rec + (observe(env),)
-    envT, recs, hs, _ = population_closed_loop(spec, rep, observe, advance_rec if record else advance, env0,
-                                               config.steps)
+        envT, recs, hs, _ = population_closed_loop(spec, rep, observe, advance_rec, env0, config.steps)
+    else:
+        # Blocks in which every robot's trial has ended (bumped, or arrived) are not simulated:
+        # the same fitness, bit for bit, and a population that bumps early (Table 3's rules
+        # alone hit J1's wall at step 30) costs a block instead of the whole trial. Robots that
+        # have bumped are parked (their wheels stopped) while the others run on: what they do
+        # no longer counts, and robots pushing against a wall cost MJX's contact solver more.
+        def parked(env, y):
+            return advance(env, jnp.where(env.alive, y, jnp.zeros_like(y)))
+
+        envT = population_outcome(spec, rep, observe, parked, env0, config.steps, done=done, catch_up=catch_up)
     per = (envT.acc / config.steps).reshape(P, E)
     traj = None
     if record:
@@ -479,7 +500,7 @@ def run_driver(world: World, drive, state0, config: TaskConfig = TaskConfig(), k
         return first(run_driver(doubled, drive, state, config, key, state_per_scenario=state_per_scenario))
     sid = jnp.arange(E, dtype=jnp.int32)
     env0 = jax.vmap(lambda s, k: _init_env(world, config, s, k))(sid, _scenario_keys(_typed(key), sid, E))
-    _, advance = _loop(world, config, True)
+    _, advance, _, _ = _loop(world, config, True)
     state0 = state0 if state_per_scenario else jax.tree.map(lambda a: jnp.broadcast_to(a, (E,) + jnp.shape(a)),
                                                              state0)
 
