@@ -265,8 +265,8 @@ def population_outcome(spec: ControllerSpec, pop: Controller, observe, advance, 
     reads of its environment only in a way ``catch_up(env, k)`` reproduces for k more steps (a
     robot that has bumped, or arrived and is only credited from then on); once true it must
     stay true. A block of ``spec.refactor_every`` steps runs, for the whole batch, only if some
-    lane is not done at its start; each lane counts the steps it was run, and ``catch_up`` gets
-    the rest. So a population whose trials all end early (Table 3's rules alone hit J1's wall
+    lane is not done at its start; the steps of the blocks skipped, the same for every lane, go
+    to ``catch_up``. So a population whose trials all end early (Table 3's rules alone hit J1's wall
     at step 30) costs a block or two instead of the whole trial.
 
     The blocks that run are :func:`population_closed_loop`'s, the same ops on the same batch,
