@@ -371,6 +371,29 @@ def _out_of_hull_option(parser) -> None:
                              f"default: {DEFAULT_OUT_OF_HULL})")
 
 
+def _cache_option(parser) -> None:
+    from rfvjax.xla import CACHE_ENV
+
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("--compile-cache", metavar="DIR",
+                   help=f"keep compiled programs in DIR, so that a later run skips their compiles (default: "
+                        f"${CACHE_ENV} if set, else ~/.cache/rfvjax/xla; {CACHE_ENV}=off leaves it off)")
+    g.add_argument("--no-compile-cache", action="store_true", help="compile everything afresh and keep nothing")
+
+
+def _start_compile_cache(args) -> None:
+    """Turns on the compile cache the options ask for (:func:`rfvjax.xla.compile_cache`) and says
+    where it is, on stderr; before anything compiles."""
+    from rfvjax import xla
+
+    if args.no_compile_cache:
+        return
+    where = xla.compile_cache(args.compile_cache)
+    if where is not None:
+        print(f"compile cache: {where} ({xla.cache_size(where) / 1e6:.0f} MB; --no-compile-cache to leave it off)",
+              file=sys.stderr, flush=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``rfvjax`` argument parser; the experiments' defaults come from their ``run``."""
     import dataclasses
@@ -385,6 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="results/demo", help="output folder (default: results/demo)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--rules", type=int, default=6, help="random rules besides the 4 corners (0..12)")
+    _cache_option(demo)
     pl_run = _defaults(plant.run)
     pl = sub.add_parser("plant", help="the paper's plant-control experiment (Table 1)",
                         description="Evolves RFV controllers for the recurrent plant of the paper's section 5.1 "
@@ -399,6 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
     pl.add_argument("--no-progress", action="store_true", help="no progress bar")
     _out_of_hull_option(pl)
+    _cache_option(pl)
     n_refs = len(plant_task.TRAINING_EXCITATIONS)
     pl.add_argument("--train-references", type=int, default=0, metavar="N", choices=range(n_refs + 1),
                     help=f"also train on N other references, 0 to {n_refs} (default 0: the paper's reference alone; "
@@ -427,6 +452,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"the generated family's arena, and whose hand-written controllers run "
                          f"(default: {khepera.ARENAS[0]})")
     _positive_option(sc, "--steps", 500, "control steps")
+    _cache_option(sc)
     kh_run, red, full = _defaults(khepera.run), khepera.REDUCED, khepera.FULL
     kh = sub.add_parser("khepera", help="the paper's evolutionary-robotics experiment (Table 2)",
                         description="Evolves RFV controllers for the Khepera light-signal task of the paper's "
@@ -455,6 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"paper: 19 cm corridors, arrival ends the trial; htree: the harder 12 cm H-tree "
                          f"(default: {kh_run['arena']})")
     _out_of_hull_option(kh)
+    _cache_option(kh)
     kh.add_argument("--apriori-consequents", choices=list(khepera.APRIORI_CONSEQUENTS),
                     default=kh_run["apriori_consequents"],
                     help="'frozen' keeps the a-priori rules whole; 'evolve' fixes only their sites and lets "
@@ -494,6 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the arena of a scenario named in --trajectory (default: a results folder's own, from its "
                          f"summary.json; else {kh_run['arena']}, the experiment's)")
     ru.add_argument("--plot", metavar="PNG", help="with --trajectory: a figure of each rule's membership over time")
+    _cache_option(ru)
     return ap
 
 
@@ -509,9 +537,11 @@ def main(argv=None) -> int:
             ap.error("--noise redrawn needs --sensor-noise > 0 or --simulator-noise")
         _use_all_cores()
         _import_mjx_quietly()
+        _start_compile_cache(args)
         return _khepera(args)
     if args.command == "scenarios":
         _import_mjx_quietly()
+        _start_compile_cache(args)
         return _scenarios(args)
     if args.command == "plant":
         if args.pop_size < 2:
@@ -523,6 +553,7 @@ def main(argv=None) -> int:
         if args.shrink_mutation is not None and not 0 < args.shrink_mutation <= 1:
             ap.error("--shrink-mutation must be in (0, 1]")
         _use_all_cores()
+        _start_compile_cache(args)
         return _plant(args)
     if args.command == "rules":
         if args.plot and not args.trajectory:
@@ -532,10 +563,12 @@ def main(argv=None) -> int:
 
             xla.configure()  # MJX batch-invariant: the fitness is the experiment's bits
             _import_mjx_quietly()
+            _start_compile_cache(args)
         return _rules(args)
     if args.command == "demo":
         if not 0 <= args.rules <= 12:
             ap.error("--rules must be between 0 and 12")
+        _start_compile_cache(args)
         return _demo(args)
     return 2  # pragma: no cover
 

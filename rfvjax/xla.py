@@ -23,14 +23,21 @@ the settings cost (and what the fixed-order sums cost) is in ``benchmarks/RESULT
 
 :func:`compile_clock` sums the time jax spends compiling (tracing, lowering, XLA), for the
 experiments' summaries and the first-chunk line of ``evolve``'s progress.
+
+:func:`compile_cache` keeps compiled programs on disk (jax's persistent compilation cache), so
+that running a command again, resuming it, or restarting a notebook skips XLA's compiles, which
+are most of a short run's time on CPU. The commands turn it on; a library user calls it.
 """
 
 from __future__ import annotations
 
 import os
+import stat
 import warnings
+from pathlib import Path
 
-__all__ = ["DETERMINISTIC_FLAGS", "compile_clock", "configure", "is_deterministic"]
+__all__ = ["CACHE_ENV", "CACHE_MAX_BYTES", "DETERMINISTIC_FLAGS", "cache_size", "compile_cache", "compile_clock",
+           "configure", "default_cache_dir", "is_deterministic"]
 
 DETERMINISTIC_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_max_isa=AVX")
 
@@ -114,3 +121,68 @@ def compile_clock():
         return total[0]
 
     return stop
+
+
+CACHE_ENV = "RFVJAX_COMPILE_CACHE"  # a folder, or "off"
+# Least recently used programs are dropped past this size.
+CACHE_MAX_BYTES = 2 * 1024**3
+_OFF = ("", "off", "0", "no", "false", "none")
+
+
+def default_cache_dir() -> Path | None:
+    """Where :func:`compile_cache` keeps programs: ``$RFVJAX_COMPILE_CACHE`` if set (None if it
+    says ``off``), else ``$XDG_CACHE_HOME/rfvjax/xla``, else ``~/.cache/rfvjax/xla``."""
+    env = os.environ.get(CACHE_ENV)
+    if env is not None:
+        return None if env.strip().lower() in _OFF else Path(env).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rfvjax" / "xla"
+
+
+def compile_cache(path: str | os.PathLike | None = None, max_bytes: int = CACHE_MAX_BYTES,
+                  min_compile_secs: float = 1.0) -> Path | None:
+    """Turns on jax's persistent compilation cache in ``path`` and returns it (None: left off).
+
+    A program compiled once (the same computation, shapes, jax and XLA versions, devices and
+    ``XLA_FLAGS``) is then loaded from disk by later processes instead of compiled again. It is
+    the same machine code, so it gives the same bits (checked on a protocol's checkpoints in
+    ``benchmarks/RESULTS.md``). ``path`` None means :func:`default_cache_dir`. Past
+    ``max_bytes`` the least recently used programs are dropped; programs that compile in less
+    than ``min_compile_secs`` are not kept (jax's default: not worth a file).
+
+    The folder holds code that jax loads and runs, so it must be the user's own: it is created
+    private (mode 700), and a folder that another user owns or that others may write to is
+    refused with a warning. That is the trust model of Python's ``__pycache__``; rfvjax's data
+    files (rule files, scenarios, checkpoints) never run code. A folder that cannot be created
+    leaves the cache off with a warning too: nothing fails for want of a cache.
+    """
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    if not isinstance(max_bytes, int) or isinstance(max_bytes, bool) or max_bytes < 1:
+        raise ValueError(f"max_bytes must be a positive int, got {max_bytes!r}")
+    if not min_compile_secs >= 0:
+        raise ValueError(f"min_compile_secs must be >= 0, got {min_compile_secs!r}")
+    p = default_cache_dir() if path is None else Path(path).expanduser()
+    if p is None:
+        return None
+    try:
+        p.mkdir(mode=0o700, parents=True, exist_ok=True)
+        st = p.stat()
+    except OSError as e:
+        warnings.warn(f"compile cache left off: cannot create {p} ({e})", stacklevel=2)
+        return None
+    if st.st_uid != os.getuid() or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        warnings.warn(f"compile cache left off: {p} is not private to this user, and it would hold code that jax "
+                      "runs (use a folder of your own, or chmod go-w it)", stacklevel=2)
+        return None
+    jax.config.update("jax_compilation_cache_max_size", max_bytes)  # needs filelock, a dependency
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_secs))
+    cc.set_cache_dir(str(p))
+    cc.reset_cache()  # jax decides once per process whether it uses a cache: make it ask again
+    return p
+
+
+def cache_size(path: str | os.PathLike) -> int:
+    """Bytes held in a compile cache folder (0 if it does not exist)."""
+    p = Path(path)
+    return sum(f.stat().st_size for f in p.iterdir() if f.is_file()) if p.is_dir() else 0

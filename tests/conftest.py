@@ -1,10 +1,15 @@
 """Shared fixtures. Compiled functions are module-level so every test reuses one compilation."""
 
 import functools
+import os
 
 from rfvjax import xla  # noqa: E402  (imports jax, but creates no backend yet)
 
 xla.configure(devices=2)  # two host devices for the sharding tests, MJX batch-invariant
+# The commands keep compiled programs in ~/.cache by default; the suite's own calls of them (and
+# the processes it starts, which inherit this) compile afresh and write nothing there. The cache's
+# tests pass folders of their own.
+os.environ[xla.CACHE_ENV] = "off"
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

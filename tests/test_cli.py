@@ -144,6 +144,7 @@ def test_commands_print_no_warp_notice(tmp_path):
     (["khepera", "--noise", "redrawn"], "--noise redrawn needs --sensor-noise > 0"),
     (["khepera", "--noise-check", "1.5"], "--noise-check must be in [0, 1)"),
     (["khepera", "--noise", "fresh"], "invalid choice"),
+    (["plant", "--compile-cache", "c", "--no-compile-cache"], "not allowed with argument"),
 ])
 def test_commands_refuse_bad_arguments(argv, message, capsys):
     with pytest.raises(SystemExit):
@@ -165,6 +166,46 @@ def test_khepera_command_reports_a_bad_rule_file(tmp_path, capsys):
         khepera.run(tmp_path / "o", noise="redrawn")
     with pytest.raises(ValueError, match="apriori_consequents must be one of frozen, evolve, got 'free'"):
         khepera.run(tmp_path / "o", apriori_consequents="free")
+
+def test_no_compile_cache_keeps_the_cache_off(monkeypatch, capsys):
+    from rfvjax import xla
+
+    monkeypatch.setattr(xla, "compile_cache", lambda *a, **k: pytest.fail("the cache was turned on"))
+    cli._start_compile_cache(cli.build_parser().parse_args(["plant", "--no-compile-cache"]))
+    monkeypatch.setattr(xla, "compile_cache", lambda path: None)  # RFVJAX_COMPILE_CACHE=off
+    cli._start_compile_cache(cli.build_parser().parse_args(["plant"]))
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.slow
+def test_a_second_run_loads_its_programs_from_the_compile_cache(tmp_path):
+    """The same tiny plant run twice, in two processes: the second loads every compiled program
+    kept by the first (the folder named once by the environment, once by the option) and
+    writes the same checkpoint."""
+    cache = tmp_path / "cache"
+
+    def run(out, *extra, **env):
+        env = dict(os.environ, PYTHONPATH=str(Path(__file__).parents[1]), JAX_LOG_COMPILES="1", **env)
+        r = subprocess.run([sys.executable, "-m", "rfvjax.cli", "plant", *TINY, "--out", str(tmp_path / out), *extra],
+                           capture_output=True, text=True, env=env, timeout=900)
+        assert r.returncode == 0, r.stderr[-3000:]
+        return r.stderr
+
+    first = run("a", RFVJAX_COMPILE_CACHE=str(cache))
+    assert f"compile cache: {cache} (0 MB" in first and "compilation cache hit" not in first
+    kept = sorted(p.name for p in cache.iterdir())
+    assert kept
+    second = run("b", "--compile-cache", str(cache))
+    assert second.count("Persistent compilation cache hit") >= sum(k.endswith("-cache") for k in kept) > 0
+    a, b = np.load(tmp_path / "a" / "checkpoint.npz"), np.load(tmp_path / "b" / "checkpoint.npz")
+    assert sorted(a.files) == sorted(b.files)
+    for k in a.files:
+        if k == "header":  # the same but for the run's wall time
+            ha, hb = (json.loads(z[k].tobytes()) for z in (a, b))
+            assert ha["meta"].pop("elapsed_s") > 0 and hb["meta"].pop("elapsed_s") > 0 and ha == hb
+        else:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
 
 @pytest.mark.slow
 def test_demo_writes_figures(tmp_path, capsys):
