@@ -102,6 +102,24 @@ def test_walk_bits_do_not_depend_on_the_batch():
     assert np.abs(np.asarray(g)).max() > 0
 
 
+def test_walks_in_rounds_are_the_lone_walks():
+    """A batch's walks run in rounds of halving batches (_walk_batch): each query gets the cell,
+    flag and step count of its walk alone (the lock-step vmap of _walk), bit for bit. From cell
+    0 the walks are long and of many lengths, so several rounds run."""
+    rng = np.random.default_rng(5)
+    _, s, a = _case(rng, 12, 3)
+    rb = delaunay.prepare(jnp.asarray(s, jnp.float32), jnp.asarray(a))
+    x = jnp.asarray(rng.random((256, 3)), jnp.float32)
+    start = jnp.zeros((256,), jnp.int32)
+    lone = jax.jit(jax.vmap(lambda s0, q: triangulation._walk(rb.ss, rb.tri, s0, q)))(start, x)
+    rounds = jax.jit(lambda s0, q: triangulation._walk_batch(rb.ss, rb.tri, s0, q, 1, (1, 2)))(start, x)
+    steps = np.asarray(lone[2])
+    assert steps.max() >= 6 and len(np.unique(steps)) >= 4
+    assert np.asarray(lone[1]).all()
+    for want, got in zip(lone, rounds):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
 def test_a_triangulation_over_capacity_warns_and_queries_use_the_lp():
     rng = np.random.default_rng(4)
     _, s, a = _case(rng, 12, 3)

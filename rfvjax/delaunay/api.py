@@ -79,7 +79,7 @@ def _search_impl(prepared: Prepared, flat, chunk) -> _Found:
         return _Found(st.basis, st.Binv, st.converged, st.pivots)
 
     def walk(qs):
-        basis, Binv, found, steps = jax.vmap(lambda q: locate(ss, tri, q))(qs)
+        basis, Binv, found, steps = locate(ss, tri, qs)
         walked = _Found(basis, Binv, found, steps)
         # Queries whose walk failed (it ended in a cell whose exact prices fail the dual test,
         # or past its cap; every one on an incomplete triangulation) are solved by the LP, and
@@ -260,6 +260,10 @@ def _prepare_jit(sites, active, out_of_hull, capacity):
 
 def query_info(prepared: Prepared, x, *, chunk: int = 1024):
     """Like :func:`query`, also returning :class:`Info` (convergence flag, pivot counts)."""
+    return _query_info(prepared, _query_args(prepared, x, chunk), chunk)
+
+
+def _query_args(prepared, x, chunk):
     if not isinstance(prepared, Prepared):
         raise TypeError(f"prepared must come from rfvjax.delaunay.prepare, got {type(prepared).__name__}")
     if not isinstance(chunk, (int, np.integer)) or chunk < 2:
@@ -268,7 +272,7 @@ def query_info(prepared: Prepared, x, *, chunk: int = 1024):
         raise ValueError("prepared holds a batch of rule bases: query them under jax.vmap")
     x, values = _queries(x, prepared.ss.A.shape[0] - 1, prepared.ss.A.dtype, "the prepared sites")
     _finite("x", values)
-    return _query_info(prepared, x, chunk)
+    return x
 
 
 @functools.partial(jax.jit, static_argnums=2)
@@ -276,12 +280,20 @@ def _query_info(prepared, x, chunk):
     return _solve_queries(prepared, x, chunk)
 
 
+@functools.partial(jax.jit, static_argnums=2)
+def _query(prepared, x, chunk):
+    # A program of its own without the Info outputs: an eager query that returned them ran
+    # 1.6x slower (12.5 ms against 7.7 ms for 10,000 walks, K = 32, n = 6), the same bits.
+    # Inside a caller's jit either inlines and the unused outputs are dropped anyway.
+    return _solve_queries(prepared, x, chunk)[0]
+
+
 def query(prepared: Prepared, x, *, chunk: int = 1024):
     """Memberships (..., K) of queries ``x`` (..., n) in a rule base made ready by
     :func:`prepare`: :func:`membership`'s simplices, found by walking the prepared
     triangulation, without rebuilding per call. :class:`Info`'s ``pivots`` then counts the
     walk's steps (the LP's pivots for a query the walk could not place)."""
-    return query_info(prepared, x, chunk=chunk)[0]
+    return _query(prepared, _query_args(prepared, x, chunk), chunk)
 
 
 def _check(sites, active, x):

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.delaunay.basis import dual_feasible, is_basic, lex_argmin, lex_clamp, refactor
+from rfvjax.delaunay.compaction import sized_rounds
 from rfvjax.delaunay.lp import SiteSet, rhs, tolerances
 from rfvjax.delaunay.simplex import solve_primal
 from rfvjax.ordered import matmul, matvec
@@ -43,6 +44,9 @@ __all__ = ["Triangulation", "default_capacity", "discover", "locate", "MAX_WALK"
 
 # Steps of one walk before it gives up (its query then goes to the LP).
 MAX_WALK = 256
+# A batch's walks: steps every walk gets, then more steps per round for the unfinished ones.
+WALK_FIRST_CAP = 3
+WALK_CAPS = (3, 6)
 # Cells of the start grid: g^n <= this, g boxes per axis.
 _GRID_CELLS = 4096
 # Cells expanded together by one round of discovery.
@@ -205,46 +209,92 @@ def discover(ss: SiteSet, capacity: int) -> Triangulation:
     g = _grid_size(n)
     axes = (jnp.arange(g, dtype=dtype) + 0.5) / g
     centres = jnp.stack(jnp.meshgrid(*([axes] * n), indexing="ij"), axis=-1).reshape(-1, n)
-    cells, walked = jax.vmap(lambda x: _walk(ss, tri, jnp.zeros((), jnp.int32), x))(centres)[:2]
+    cells, walked = _walk_batch(ss, tri, jnp.zeros((centres.shape[0],), jnp.int32), centres)[:2]
     return tri._replace(grid=jnp.where(walked, cells, 0).astype(jnp.int32))
+
+
+class _Walk(NamedTuple):
+    """One walk's state between rounds: resumed exactly, so its bits do not depend on the round."""
+
+    b: jax.Array  # (n+1,) the query's right-hand side
+    s: jax.Array  # () int32 current cell (< 0: stepped off the known cells)
+    steps: jax.Array  # () int32
+    r: jax.Array  # () int32 row of the most negative weight
+    out: jax.Array  # () bool that weight is below the feasibility tolerance
+
+
+def _weights(ss: SiteSet, tri: Triangulation, s, b):
+    lam = matvec(tri.Binv[s], b)
+    r = jnp.argmin(lam)
+    return r, lam[r] < -tolerances(ss.A.dtype)[0]
+
+
+def _walk_start(ss: SiteSet, tri: Triangulation, start, x) -> _Walk:
+    b = rhs(x)
+    r, out = _weights(ss, tri, start, b)
+    return _Walk(b, start, jnp.zeros((), jnp.int32), r, out)
+
+
+def _walking(w: _Walk, limit=MAX_WALK):
+    return w.out & (w.s >= 0) & (w.steps < limit)
+
+
+def _walk_run(ss: SiteSet, tri: Triangulation, w: _Walk, limit) -> _Walk:
+    """Steps of walk ``w`` until it ends or has taken ``limit`` steps in all."""
+
+    def body(w):
+        s = tri.nbr[w.s, w.r]
+        r, out = _weights(ss, tri, jnp.maximum(s, 0), w.b)
+        return w._replace(s=s, steps=w.steps + 1, r=r, out=out)
+
+    return jax.lax.while_loop(lambda w: _walking(w, limit), body, w)
+
+
+def _walk_end(tri: Triangulation, w: _Walk):
+    # Accepted by the LP's own tests: primal feasible (above) and dual feasible (exact prices);
+    # a walk that stepped off the known cells (s < 0) is not, whatever cell 0 says.
+    s = jnp.maximum(w.s, 0)
+    return s, (w.s >= 0) & (w.steps < MAX_WALK) & ~w.out & tri.optimal[s], w.steps
 
 
 def _walk(ss: SiteSet, tri: Triangulation, start, x):
     """(cell, found, steps) of query x from cell ``start``."""
-    feas_tol = tolerances(ss.A.dtype)[0]
-    b = rhs(x)
+    return _walk_end(tri, _walk_run(ss, tri, _walk_start(ss, tri, start, x), MAX_WALK))
 
-    def weights(s):
-        lam = matvec(tri.Binv[s], b)
-        r = jnp.argmin(lam)
-        return r, lam[r] < -feas_tol
 
-    def cond(c):
-        s, steps, r, out = c
-        return out & (s >= 0) & (steps < MAX_WALK)
+def _walk_batch(ss: SiteSet, tri: Triangulation, start, x, first_cap: int = WALK_FIRST_CAP,
+                caps: tuple = WALK_CAPS):
+    """:func:`_walk` for a batch of queries (leading axis of ``start``, ``x``) without lock-step
+    waste.
 
-    def body(c):
-        s, steps, r, _ = c
-        s = tri.nbr[s, r]
-        r, out = weights(jnp.maximum(s, 0))
-        return s, steps + 1, r, out
+    Why: under vmap a ``while_loop`` runs until its slowest lane is done, and walks are short on
+    average but long for a few: from the grid box's cell, 10,000 queries of 32 random sites in
+    6-D take 3.9 steps on average, their chunks of 1,024 take 17-28 (the slowest lane's), so a
+    lock-step chunk spends ~6x the steps it needs. So every walk gets ``first_cap`` steps, then
+    the unfinished ones go on in rounds of ``caps`` more steps, gathered into halving batches
+    (:func:`~rfvjax.delaunay.compaction.sized_rounds`). Each walk is resumed exactly, so its
+    result is :func:`_walk`'s for that query alone, bit for bit.
+    """
 
-    r0, out0 = weights(start)
-    s, steps, _, out = jax.lax.while_loop(cond, body, (start, jnp.zeros((), jnp.int32), r0, out0))
-    # Accepted by the LP's own tests: primal feasible (above) and dual feasible (exact prices);
-    # a walk that stepped off the known cells (s < 0) is not, whatever cell 0 says.
-    known = s >= 0
-    s = jnp.maximum(s, 0)
-    return s, known & (steps < MAX_WALK) & ~out & tri.optimal[s], steps
+    def run(w, idx, cap):
+        return jax.vmap(lambda w: _walk_run(ss, tri, w, jnp.minimum(w.steps + cap, MAX_WALK)))(w)
+
+    w = jax.vmap(lambda s, q: _walk_start(ss, tri, s, q))(start, x)
+    w = run(w, None, first_cap)
+    # No round of a single lane: XLA squeezes a batch of one away and compiles other fusions.
+    levels = max(1, min(6, int(np.log2(max(2, x.shape[0])))))
+    w = sized_rounds(w, jax.vmap(_walking), run, tuple(caps) + (MAX_WALK,), levels)
+    return jax.vmap(lambda w: _walk_end(tri, w))(w)
 
 
 def locate(ss: SiteSet, tri: Triangulation, x):
-    """(basis, Binv, found, steps) of query x: the cell holding it, walked from its grid box's."""
+    """(basis, Binv, found, steps) of queries x (Q, n): the cell holding each, walked from its
+    grid box's cell (:func:`_walk_batch`)."""
     n = x.shape[-1]
     g = _grid_size(n)
     box = jnp.clip(jnp.floor(jnp.clip(x, 0.0, 1.0) * g).astype(jnp.int32), 0, g - 1)
-    flat = jnp.zeros((), jnp.int32)
+    flat = jnp.zeros(x.shape[:-1], jnp.int32)
     for i in range(n):
-        flat = flat * g + box[i]
-    s, found, steps = _walk(ss, tri, tri.grid[flat], x)
+        flat = flat * g + box[..., i]
+    s, found, steps = _walk_batch(ss, tri, tri.grid[flat], x)
     return tri.basis[s], tri.Binv[s], found & tri.complete, steps
