@@ -52,7 +52,11 @@ def smooth_trajectories(rng, sites: np.ndarray, T: int) -> np.ndarray:
     return np.einsum("ptk,pkn->ptn", w, sites)
 
 
-def _time(fn, repeats):
+def _time(fn, repeats, warmup=3):
+    # Untimed calls first: the first few calls after a compile run 2-3x slower (24, 14, 13 ms,
+    # then ~7.5 ms for 10,000 prepared queries), and a median of 5 would still hold them.
+    for _ in range(warmup):
+        jax.block_until_ready(fn())
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
