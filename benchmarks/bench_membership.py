@@ -207,7 +207,7 @@ def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0, scales=((32, 2), 
     def warm_sp():
         return [scipy_membership(pop[p], xs[p]) for p in range(P)]
 
-    t_warm_sp = _time(warm_sp, max(1, repeats // 2))
+    t_warm_sp = _time(warm_sp, max(1, repeats // 2), warmup=0)  # a Python loop of ~1 s: nothing to warm
     pivots = float(np.mean(np.asarray(info.pivots)))
     rows = [
         ["(a) cold, 1 site set", f"{Q:,} queries", f"{Q / t_cold:,.0f}", f"{Q / t_cold_sp:,.0f}",

@@ -629,6 +629,9 @@ def test_prepared_queries_equal_membership_bit_for_bit():
     np.testing.assert_allclose(np.asarray(delaunay.query(delaunay.prepare(sites, active), x)), mu, atol=1e-5)
     walked = jax.vmap(lambda r: delaunay.query(r, x, chunk=16))(jax.vmap(delaunay.prepare)(pop, act))
     np.testing.assert_allclose(np.asarray(walked), np.asarray(mus), atol=1e-5)
+    for p in range(3):  # each rule base's walks, batched with the others', are its own alone
+        alone = delaunay.query(delaunay.prepare(pop[p], act[p]), x, chunk=16)
+        np.testing.assert_array_equal(np.asarray(walked[p]), np.asarray(alone))
 
 
 WARM_NAN_CASE = Path(__file__).parent / "data" / "warm_nan_case.npz"

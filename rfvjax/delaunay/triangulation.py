@@ -271,9 +271,12 @@ def _walk_batch(ss: SiteSet, tri: Triangulation, start, x, first_cap: int = WALK
     average but long for a few: from the grid box's cell, 10,000 queries of 32 random sites in
     6-D take 3.9 steps on average, their chunks of 1,024 take 17-28 (the slowest lane's), so a
     lock-step chunk spends ~6x the steps it needs. So every walk gets ``first_cap`` steps, then
-    the unfinished ones go on in rounds of ``caps`` more steps, gathered into halving batches
+    the unfinished ones go on in rounds of ``caps[r]`` more steps (the last round up to
+    ``MAX_WALK``), gathered into halving batches
     (:func:`~rfvjax.delaunay.compaction.sized_rounds`). Each walk is resumed exactly, so its
-    result is :func:`_walk`'s for that query alone, bit for bit.
+    result is :func:`_walk`'s for that query alone, bit for bit. Under a vmap over rule bases
+    the rounds' branch is batched too, so every branch runs and this is no faster than lock
+    step there (the same bits; ``jax.vmap(prepare)`` then ``query`` is not a hot path).
     """
 
     def run(w, idx, cap):
@@ -288,8 +291,9 @@ def _walk_batch(ss: SiteSet, tri: Triangulation, start, x, first_cap: int = WALK
 
 
 def locate(ss: SiteSet, tri: Triangulation, x):
-    """(basis, Binv, found, steps) of queries x (Q, n): the cell holding each, walked from its
-    grid box's cell (:func:`_walk_batch`)."""
+    """(basis, Binv, found, steps) of queries x (Q, n), Q >= 2 (a lone query comes as two, see
+    :mod:`~rfvjax.delaunay.api`): the cell holding each, walked from its grid box's cell
+    (:func:`_walk_batch`)."""
     n = x.shape[-1]
     g = _grid_size(n)
     box = jnp.clip(jnp.floor(jnp.clip(x, 0.0, 1.0) * g).astype(jnp.int32), 0, g - 1)
