@@ -463,6 +463,23 @@ def test_sized_rounds_give_each_lane_its_caps_until_done():
     np.testing.assert_array_equal(np.asarray(rounds), np.where(w > 0, need + 1, 0))
 
 
+@pytest.mark.parametrize("B, sizes", [(1, [1]), (2, [2]), (3, [3]), (16, [2, 4, 8, 16]), (50, [3, 6, 12, 25, 50])])
+def test_sized_rounds_never_gather_a_batch_of_one(B, sizes):
+    """The batch sizes the rounds compile: halvings of B down to 2 lanes, never a gathered lane
+    alone (XLA compiles a batch of one differently), with the default 6 levels, which would
+    reach 1 for B <= 32."""
+    from rfvjax.delaunay.compaction import sized_rounds
+
+    seen = set()
+
+    def run(t, idx, cap):
+        seen.add(t.shape[0])  # at trace time: one entry per compiled batch size
+        return jnp.maximum(t - cap, 0)
+
+    sized_rounds(jnp.arange(B, dtype=jnp.int32), lambda t: t > 0, run, (1, 100))
+    assert sorted(seen) == sizes
+
+
 # ---------------------------------------------------------------- compilation and API
 @pytest.mark.slow
 def test_no_recompile_with_new_values(caplog):

@@ -51,12 +51,15 @@ def sized_rounds(tree, todo, run, caps: tuple, levels: int = 6):
 
     Round r runs the unfinished lanes, gathered, for ``caps[r]`` more steps (``caps[-1]`` for
     every later round) in a batch of the smallest of B, B/2, ..., B/2^(levels-1) lanes that
-    holds them all: ``run(lanes, idx, cap)``, with ``idx`` None for the whole batch. So a round
-    wastes at most half its batch on finished lanes, however many lanes are left, where fixed
-    stage sizes fit one pivoting rate only. Each lane's result is the same in any round.
+    holds them all, never of one lane unless B is 1: ``run(lanes, idx, cap)``, with ``idx`` None
+    for the whole batch. So a round wastes at most half its batch on finished lanes, however
+    many lanes are left, where fixed stage sizes fit one pivoting rate only. Each lane's result
+    is the same in any round.
     """
     B = todo(tree).shape[0]
-    sizes = sorted({max(1, B >> j) for j in range(levels)})
+    # No gathered batch of one: XLA squeezes a batch of one away and compiles other fusions, so
+    # a lane's bits could depend on whether it finished alone.
+    sizes = sorted({B >> j for j in range(levels) if B >> j >= 2} | {B})
     cap_of = jnp.asarray(caps, jnp.int32)
 
     def branch(M):

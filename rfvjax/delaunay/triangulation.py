@@ -284,9 +284,7 @@ def _walk_batch(ss: SiteSet, tri: Triangulation, start, x, first_cap: int = WALK
 
     w = jax.vmap(lambda s, q: _walk_start(ss, tri, s, q))(start, x)
     w = run(w, None, first_cap)
-    # No round of a single lane: XLA squeezes a batch of one away and compiles other fusions.
-    levels = max(1, min(6, int(np.log2(max(2, x.shape[0])))))
-    w = sized_rounds(w, jax.vmap(_walking), run, tuple(caps) + (MAX_WALK,), levels)
+    w = sized_rounds(w, jax.vmap(_walking), run, tuple(caps) + (MAX_WALK,))
     return jax.vmap(lambda w: _walk_end(tri, w))(w)
 
 
