@@ -141,6 +141,11 @@ def test_a_triangulation_over_capacity_warns_and_queries_use_the_lp():
     assert not bool(tri.tri.complete)
     mu, info = delaunay.query_info(tri, x)
     np.testing.assert_array_equal(np.asarray(mu), np.asarray(delaunay.membership(s, a, x)))
+    # More failed walks than an LP batch holds: rounds of `chunk` lanes (here 4 of them), each
+    # query still the LP's own answer.
+    x = jnp.asarray(rng.random((200, 3)), jnp.float32)
+    np.testing.assert_array_equal(np.asarray(delaunay.query(tri, x, chunk=64)),
+                                  np.asarray(delaunay.membership(s, a, x)))
 
 
 @pytest.mark.slow

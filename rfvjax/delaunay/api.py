@@ -70,7 +70,8 @@ class _Found(NamedTuple):
 
 
 def _search_impl(prepared: Prepared, flat, chunk) -> _Found:
-    """Optimal bases of queries ``flat`` (Q, n), ``chunk`` at a time (``lax.map``)."""
+    """Optimal bases of queries ``flat`` (Q, n): walks (or LP solves, without a triangulation)
+    ``chunk`` at a time (``lax.map``), then LP solves of the walks that failed."""
     ss, anchors, tri = prepared
     Q, n = flat.shape
 
@@ -78,41 +79,56 @@ def _search_impl(prepared: Prepared, flat, chunk) -> _Found:
         st = solve_chunk(ss, anchors, qs)
         return _Found(st.basis, st.Binv, st.converged, st.pivots)
 
+    def chunked(fn, qs):
+        # fn over (Q', n) queries, ``chunk`` at a time: bounded memory for any batch.
+        if qs.shape[0] <= chunk:
+            return fn(qs)
+        pad = (-qs.shape[0]) % chunk
+        padded = jnp.concatenate([qs, jnp.broadcast_to(qs[-1:], (pad, n))]) if pad else qs
+        out = jax.lax.map(fn, padded.reshape((-1, chunk, n)))
+        return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[: qs.shape[0]], out)
+
     def walk(qs):
-        basis, Binv, found, steps = locate(ss, tri, qs)
-        walked = _Found(basis, Binv, found, steps)
+        return _Found(*locate(ss, tri, qs))
+
+    def search(qs):
+        if tri is None:
+            return chunked(lp, qs)
+        walked = chunked(walk, qs)
         # Queries whose walk failed (it ended in a cell whose exact prices fail the dual test,
         # or past its cap; every one on an incomplete triangulation) are solved by the LP, and
-        # only they take its result: a query's answer does not depend on its batch. A few are
-        # gathered into a small LP batch; many, the whole chunk. One branch per chunk.
-        F = max(2, qs.shape[0] // 16)
+        # only they take its result: a query's answer does not depend on its batch. The failed
+        # queries of the whole batch are gathered into one LP batch of 16 lanes where that holds
+        # them, else into rounds of ``chunk``. Why: walks fail rarely but in most chunks (8 of
+        # 10,000 in-hull queries, in 7 of 10 chunks, K = 32, n = 6), and each chunk solved an
+        # LP batch of chunk/16 lanes. Two LP sizes, as before: a third (128) cost ~9 s of compile.
+        B = qs.shape[0]
+        last = min(B, chunk)
+        small = [M for M in (16,) if M < last]
 
-        def redo(lanes, idx=None):
+        def redo(t, idx=None):
             # The LP's answer where the walk failed; lanes pulled in to fill a batch keep theirs.
-            w, q = lanes
-            fix = ~w.converged  # the walk's flag: found
-            return jax.tree.map(lambda a, b: jnp.where(fix.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), w, lp(q)), q
+            w, q, todo = t
+            w = jax.tree.map(lambda a, b: jnp.where(todo.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), w, lp(q))
+            return w, q, jnp.zeros_like(todo)
 
-        def few():
-            return compact_round((walked, qs), ~found, F, redo)[0]
+        def one_round(M):
+            return lambda t: compact_round(t, t[2], M, redo)
 
-        failed = jnp.sum(~found)
-        every = lambda: redo((walked, qs))[0]  # noqa: E731
-        return jax.lax.switch(jnp.minimum(failed, 1) + (failed > F), [lambda: walked, few, every])
+        def rounds(t):
+            return jax.lax.while_loop(lambda t: jnp.any(t[2]), one_round(last), t)
 
-    solve = lp if tri is None else walk
+        t = (walked, qs, ~walked.converged)  # the walk's flag: found
+        bounds = jnp.asarray([0] + small, jnp.int32)
+        j = jnp.searchsorted(bounds, jnp.sum(t[2], dtype=jnp.int32))  # 0: none failed
+        return jax.lax.switch(j, [lambda t: t] + [one_round(M) for M in small] + [rounds], t)[0]
 
     if Q == 1:
         # A batch of one is squeezed away and compiled with other fusions (fused multiply-adds
         # round differently): a lone query is solved as two, so that it gets the bits it gets
         # in any batch.
-        return first(solve(twice(flat)))
-    if Q <= chunk:
-        return solve(flat)
-    pad = (-Q) % chunk
-    padded = jnp.concatenate([flat, jnp.broadcast_to(flat[-1:], (pad, n))]) if pad else flat
-    found = jax.lax.map(solve, padded.reshape((-1, chunk, n)))
-    return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:Q], found)
+        return first(search(twice(flat)))
+    return search(flat)
 
 
 @functools.cache
