@@ -467,7 +467,7 @@ def test_sized_rounds_give_each_lane_its_caps_until_done():
 def test_sized_rounds_never_gather_a_batch_of_one(B, sizes):
     """The batch sizes the rounds compile: halvings of B down to 2 lanes, never a gathered lane
     alone (XLA compiles a batch of one differently), with the default 6 levels, which would
-    reach 1 for B <= 32."""
+    reach 1 for B < 64."""
     from rfvjax.delaunay.compaction import sized_rounds
 
     seen = set()

@@ -148,6 +148,50 @@ def test_a_triangulation_over_capacity_warns_and_queries_use_the_lp():
                                   np.asarray(delaunay.membership(s, a, x)))
 
 
+def test_failed_walks_take_the_lp_answer_and_the_others_keep_theirs():
+    """Cells marked not optimal make their walks fail: 1-16 failures (one LP batch of 16),
+    17-64 and more than 64 (rounds of chunk = 64 lanes, filled with lanes that must keep their
+    walks). Each failed query gets the LP's bits, pivots included; every other query keeps its
+    walk's bits and step count; a lone failed query gets its batched bits."""
+    rng = np.random.default_rng(8)
+    _, s, a = _case(rng, 12, 3)
+    s, a = jnp.asarray(s, jnp.float32), jnp.asarray(a)
+    rb = delaunay.prepare(s, a)
+    x = jnp.asarray(rng.random((300, 3)), jnp.float32)
+    info_of = jax.jit(lambda rb, x: delaunay.query_info(rb, x, chunk=64))
+    found_of = jax.jit(lambda rb, x: triangulation.locate(rb.ss, rb.tri, x)[2])
+    mu_walk, info_walk = info_of(rb, x)
+    mu_lp, info_lp = delaunay.membership_info(s, a, x)
+    assert bool(np.all(np.asarray(found_of(rb, x))))
+    # Each query's cell, by its basis; the least-visited cells first, until the failures reach
+    # each range.
+    rows = {tuple(b): i for i, b in enumerate(np.asarray(rb.tri.basis[: int(rb.tri.count)]))}
+    cell = np.array([rows[tuple(b)] for b in np.asarray(triangulation.locate(rb.ss, rb.tri, x)[0])])
+    used, visits = np.unique(cell, return_counts=True)
+    order = used[np.argsort(visits, kind="stable")]
+    seen = set()
+    for lo, hi in ((1, 16), (17, 64), (65, 300)):
+        broken = np.zeros(len(cell), bool)
+        for k in order:
+            if broken.sum() >= lo:
+                break
+            broken |= cell == k
+        if not lo <= broken.sum() <= hi:
+            continue  # overshot the range (the assertion below says which)
+        bad = rb._replace(tri=rb.tri._replace(optimal=rb.tri.optimal.at[np.unique(cell[broken])].set(False)))
+        fail = ~np.asarray(found_of(bad, x))
+        np.testing.assert_array_equal(fail, broken)
+        mu, info = info_of(bad, x)
+        for got, walk, lp in ((mu, mu_walk, mu_lp), (info.pivots, info_walk.pivots, info_lp.pivots)):
+            got, walk, lp = np.asarray(got), np.asarray(walk), np.asarray(lp)
+            np.testing.assert_array_equal(got[fail], lp[fail])
+            np.testing.assert_array_equal(got[~fail], walk[~fail])
+        i = int(np.flatnonzero(fail)[0])
+        np.testing.assert_array_equal(np.asarray(delaunay.query(bad, x[i])), np.asarray(mu)[i])
+        seen.add(lo)
+    assert seen == {1, 17, 65}, seen  # every branch ran
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("rule", delaunay.OUT_OF_HULL)
 def test_the_walk_keeps_the_stated_tie_break(rule):

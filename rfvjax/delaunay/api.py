@@ -99,14 +99,15 @@ def _search_impl(prepared: Prepared, flat, chunk) -> _Found:
         # or past its cap; every one on an incomplete triangulation) are solved by the LP, and
         # only they take its result: a query's answer does not depend on its batch. The failed
         # queries of the whole batch are gathered into one LP batch of 16 lanes where that holds
-        # them, else into rounds of ``chunk``. Why: walks fail rarely but in most chunks (8 of
-        # 10,000 in-hull queries, in 7 of 10 chunks, K = 32, n = 6), and each chunk solved an
-        # LP batch of chunk/16 lanes. Two LP sizes, as before: a third (128) cost ~9 s of compile.
+        # them, else into rounds of min(B, chunk) lanes (so 16 to 17 failures is a step from 16
+        # LP lanes to chunk). Why: walks fail rarely but in most chunks (8 of 10,000 in-hull
+        # queries, in 7 of 10 chunks, K = 32, n = 6), and each chunk solved an LP batch of
+        # chunk/16 lanes. Two LP sizes, as before: a third (128) cost ~9 s of compile.
         B = qs.shape[0]
         last = min(B, chunk)
         small = [M for M in (16,) if M < last]
 
-        def redo(t, idx=None):
+        def redo(t, idx):
             # The LP's answer where the walk failed; lanes pulled in to fill a batch keep theirs.
             w, q, todo = t
             w = jax.tree.map(lambda a, b: jnp.where(todo.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), w, lp(q))
