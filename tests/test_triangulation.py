@@ -159,14 +159,15 @@ def test_failed_walks_take_the_lp_answer_and_the_others_keep_theirs():
     rb = delaunay.prepare(s, a)
     x = jnp.asarray(rng.random((300, 3)), jnp.float32)
     info_of = jax.jit(lambda rb, x: delaunay.query_info(rb, x, chunk=64))
-    found_of = jax.jit(lambda rb, x: triangulation.locate(rb.ss, rb.tri, x)[2])
+    locate = jax.jit(lambda rb, x: triangulation.locate(rb.ss, rb.tri, x))
     mu_walk, info_walk = info_of(rb, x)
     mu_lp, info_lp = delaunay.membership_info(s, a, x)
-    assert bool(np.all(np.asarray(found_of(rb, x))))
+    basis, _, found, _ = locate(rb, x)
+    assert bool(np.all(np.asarray(found)))
     # Each query's cell, by its basis; the least-visited cells first, until the failures reach
     # each range.
     rows = {tuple(b): i for i, b in enumerate(np.asarray(rb.tri.basis[: int(rb.tri.count)]))}
-    cell = np.array([rows[tuple(b)] for b in np.asarray(triangulation.locate(rb.ss, rb.tri, x)[0])])
+    cell = np.array([rows[tuple(b)] for b in np.asarray(basis)])
     used, visits = np.unique(cell, return_counts=True)
     order = used[np.argsort(visits, kind="stable")]
     seen = set()
@@ -179,7 +180,7 @@ def test_failed_walks_take_the_lp_answer_and_the_others_keep_theirs():
         if not lo <= broken.sum() <= hi:
             continue  # overshot the range (the assertion below says which)
         bad = rb._replace(tri=rb.tri._replace(optimal=rb.tri.optimal.at[np.unique(cell[broken])].set(False)))
-        fail = ~np.asarray(found_of(bad, x))
+        fail = ~np.asarray(locate(bad, x)[2])
         np.testing.assert_array_equal(fail, broken)
         mu, info = info_of(bad, x)
         for got, walk, lp in ((mu, mu_walk, mu_lp), (info.pivots, info_walk.pivots, info_lp.pivots)):

@@ -105,7 +105,7 @@ def _search_impl(prepared: Prepared, flat, chunk) -> _Found:
         # chunk/16 lanes. Two LP sizes, as before: a third (128) cost ~9 s of compile.
         B = qs.shape[0]
         last = min(B, chunk)
-        small = [M for M in (16,) if M < last]
+        small = [16] if 16 < last else []  # the one LP batch size below the rounds'
 
         def redo(t, idx):
             # The LP's answer where the walk failed; lanes pulled in to fill a batch keep theirs.
