@@ -18,22 +18,33 @@ sites with the large simplex's vertices (find_simplex + barycentric + renormalis
 (e) how the cold batch of (a) scales: n = 2 and n = 3 (the plant) at K = 32, and K = 64 at n = 6;
 (e') the same for prepared queries (preparation times in the note).
 SciPy path: Delaunay build per site set + find_simplex + barycentric coordinates in NumPy.
-Compile time is reported apart; times are medians of repeats. Appends the table to
-benchmarks/RESULTS.md unless --no-record.
+Runs under rfvjax.xla.configure() (RFVJAX_XLA_DEFAULTS=1: jax's defaults). Compile time is
+reported apart; times are medians of repeats. Appends the table to benchmarks/RESULTS.md unless
+--no-record.
 """
 
 from __future__ import annotations
 
-import argparse
-import functools
-import time
+import os
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+from rfvjax import xla  # noqa: E402  (no backend yet)
 
-from rfvjax.delaunay import membership, membership_trajectory, prepare, query, query_info
-from rfvjax.testing import scipy_large_simplex_membership, scipy_membership, scipy_query
+# The commands' settings (rfvjax.xla.configure(), which the README tells library users to call
+# first), like the other benchmarks; RFVJAX_XLA_DEFAULTS=1 measures under jax's defaults. It
+# matters here: without the determinism flags rfvjax's fixed-order products are formed whole
+# (benchmarks/RESULTS.md, 2026-12-24: prepared queries 1.1-3x slower, compiles ~1.3x longer).
+xla.configure(deterministic=not os.environ.get("RFVJAX_XLA_DEFAULTS"))
+
+import argparse  # noqa: E402
+import functools  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from rfvjax.delaunay import membership, membership_trajectory, prepare, query, query_info  # noqa: E402
+from rfvjax.testing import scipy_large_simplex_membership, scipy_membership, scipy_query  # noqa: E402
 
 try:  # run as a script or as a module
     from benchmarks._record import report, table
@@ -237,7 +248,8 @@ def run(K=32, n=6, Q=10_000, P=50, T=2_000, repeats=5, seed=0, scales=((32, 2), 
     rows += [_cold_row(f"(e) cold, K={k} n={d}", rng, k, d, Q, repeats) for k, d in scales]
     rows += [_prepared_row(f"(e') prepared, K={k} n={d}", rng, k, d, Q, repeats) for k, d in scales]
     header = ["case", "size", "rfvjax memberships/s", "scipy memberships/s", "speed-up", "compile s", "note"]
-    return header, rows, dict(K=K, n=n, dtype="float32", repeats=repeats)
+    settings = "rfvjax.xla.configure()" if xla.is_deterministic() else "jax defaults"
+    return header, rows, dict(K=K, n=n, dtype="float32", repeats=repeats, xla=settings)
 
 
 def main(argv=None):

@@ -9,6 +9,7 @@ from benchmarks._record import record, report, table
 @pytest.mark.slow
 def test_benchmark_smoke(tmp_path):
     header, rows, meta = bench_membership.run(K=8, n=2, Q=300, P=2, T=64, repeats=1, scales=((8, 3),))
+    assert meta["xla"] == "rfvjax.xla.configure()"  # the settings the suite runs under, recorded
     names = [r[0] for r in rows]
     assert names == ["(a) cold, 1 site set", "(b) warm rollouts", "(c) prepared: preparation",
                      "(c) prepared: queries", "(c0) prepared without triangulation: queries",
