@@ -30,7 +30,7 @@ import os
 from rfvjax import xla  # noqa: E402  (no backend yet)
 
 # The commands' settings (rfvjax.xla.configure(), which the README tells library users to call
-# first), like the other benchmarks; RFVJAX_XLA_DEFAULTS=1 measures under jax's defaults. It
+# first), as in bench_plant and bench_khepera; RFVJAX_XLA_DEFAULTS=1 measures jax's defaults. It
 # matters here: without the determinism flags rfvjax's fixed-order products are formed whole
 # (benchmarks/RESULTS.md, 2026-12-24: prepared queries 1.1-3x slower, compiles ~1.3x longer).
 xla.configure(deterministic=not os.environ.get("RFVJAX_XLA_DEFAULTS"))

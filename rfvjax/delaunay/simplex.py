@@ -178,9 +178,9 @@ def solve_dual_batch(ss: SiteSet, st: LPState, x: jax.Array, first_cap: int = 0,
     costs ~1 us per lane on XLA:CPU. So every lane gets ``first_cap`` pivots (0: just the
     feasibility test); then the unfinished lanes go on in rounds (:func:`sized_rounds`), round r
     for ``caps[r]`` more pivots (then to the end), gathered into the smallest of B, B/2, ...,
-    B/2^(levels-1) lanes (never one lane) that holds them. The rounds follow the pivoting rate, which varies
-    with the controllers: evolved plain Khepera controllers pivot at 30% of steps (0.6 pivots
-    a step), Table 3's a-priori ones under the simulator's noise at 74% (2.0), because the
+    B/2^(levels-1) lanes (never one lane) that holds them. The rounds follow the pivoting rate,
+    which varies with the controllers: evolved plain Khepera controllers pivot at 30% of steps
+    (0.6 pivots a step), Table 3's a-priori ones under the simulator's noise at 74% (2.0), because the
     noise jitters their inputs across the thin simplices over the face that Table 3's sites
     span. Fixed stages (halving batches of 1, 2, 3, 4 pivots, then everything left at once)
     fitted the first and cost 2.1x more on the second (``benchmarks/RESULTS.md``).
