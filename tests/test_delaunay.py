@@ -347,6 +347,53 @@ def test_warm_trajectory_in_float64_matches_scipy():
     np.testing.assert_allclose(np.asarray(mu), scipy_membership(sites, xs)[0], atol=1e-9)
 
 
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rule", delaunay.OUT_OF_HULL)
+def test_vmapped_trajectories_get_each_lanes_lone_bits(rule):
+    """Under vmap the trajectory search runs every lane through its blocks at its own pace
+    (tracking._search_lanes) instead of block by block in lock step. Each lane must still get
+    the bits of its trajectory alone (tracking._search), however many basis changes the other
+    lanes make: with batched or shared site masks, and under a vmap inside a vmap."""
+    rng = np.random.default_rng(21)
+    P, K, n, T, block = 4, 10, 3, 150, 8  # 150 steps: the last block is padded
+    sites = jnp.asarray(rng.random((P, K, n)), jnp.float32)
+    active = jnp.asarray(rng.random((P, K)) < 0.85)
+    # Lanes from standing still to fast, in and out of the hull: very different event counts.
+    xs = []
+    for knots in (1, 3, 8, 20):
+        pts = rng.random((knots + 1, n)) * 1.2 - 0.1
+        t = np.linspace(0, knots, T)
+        i = np.minimum(t.astype(int), max(knots - 1, 0))
+        f = (t - i)[:, None] if knots > 1 else np.zeros((T, 1))
+        xs.append((1 - f) * pts[i] + f * pts[np.minimum(i + 1, knots)])
+    xs = jnp.asarray(np.stack(xs), jnp.float32)
+    f = functools.partial(membership_trajectory, block=block, out_of_hull=rule)
+    mu, info = jax.jit(jax.vmap(f))(sites, active, xs)
+    mu_shared, info_shared = jax.jit(jax.vmap(f, in_axes=(0, None, 0)))(sites, active[0], xs)
+    mu_nested, _ = jax.jit(jax.vmap(jax.vmap(f)))(*(jnp.stack([a[::-1], a]) for a in (sites, active, xs)))
+    lone = jax.jit(f)
+    changes = []
+    for p in range(P):
+        m1, i1 = lone(sites[p], active[p], xs[p])
+        np.testing.assert_array_equal(np.asarray(mu[p]), np.asarray(m1))
+        np.testing.assert_array_equal(np.asarray(info.pivots[p]), np.asarray(i1.pivots))
+        np.testing.assert_array_equal(np.asarray(info.converged[p]), np.asarray(i1.converged))
+        np.testing.assert_array_equal(np.asarray(mu_nested[1, p]), np.asarray(m1))
+        np.testing.assert_array_equal(np.asarray(mu_nested[0, P - 1 - p]), np.asarray(m1))
+        m2, i2 = lone(sites[p], active[0], xs[p])
+        np.testing.assert_array_equal(np.asarray(mu_shared[p]), np.asarray(m2))
+        np.testing.assert_array_equal(np.asarray(info_shared.pivots[p]), np.asarray(i2.pivots))
+        changes.append(int(np.sum(np.asarray(i1.pivots) > 0)))
+    assert changes[0] <= 1 and changes[-1] > 3 * max(changes[1], 1)  # the lanes really differ
+    # Differentiable through the readout, like membership (the search is cut from autodiff).
+    loss = lambda mus: jnp.sum(mus * jnp.arange(K, dtype=jnp.float32))  # noqa: E731
+    g = jax.jit(jax.grad(lambda s: loss(jax.vmap(f)(s, active, xs)[0])))(sites)
+    cold = jax.vmap(functools.partial(membership, out_of_hull=rule))
+    g_cold = jax.jit(jax.grad(lambda s: loss(cold(s, active, xs))))(sites)
+    assert float(jnp.max(jnp.abs(g))) > 1.0
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g_cold), rtol=1e-3, atol=1e-3)
+
 @pytest.mark.parametrize("rule", delaunay.OUT_OF_HULL)
 def test_a_cold_solve_from_a_precomputed_start_is_the_same_bits(rule):
     """solve_primal / primal_fallback from virtual_start(ss) computed once (what the warm

@@ -80,7 +80,9 @@ sites are active:
   (``jax.custom_batching.custom_vmap``) that folds the vmapped axis into its query axis, so
   the solver's loops and branches are not batched lane by lane (that ran 5-10x slower). The
   rule sits around the search only, which has no gradient; memberships stay differentiable
-  through the readout.
+  through the readout. ``jax.vmap`` over trajectories (:func:`membership_trajectory`) has a
+  rule of its own too: every lane goes through its blocks at its own pace instead of each
+  block waiting for the lane with the most basis changes, with each lane's lone bits.
 
 Everything here is pure and traceable; jit and vmap are the caller's.
 
