@@ -165,7 +165,7 @@ def _search_lanes(ss, st, xs, R) -> _Path:
     through a vmapped loop would copy it all at every iteration. Each step then reads the last
     event at or before it. Block starts rebuild only the lanes whose basis changed since their
     last rebuild, half the lanes at a time: the others' inverse and prices already are a
-    rebuild's. Alternated against the plain vmap in one process, 1.13-1.25x on the shape above
+    rebuild's. Alternated against the plain vmap in one process, 1.18-1.23x on the shape above
     (``benchmarks/RESULTS.md``): an iteration costs more than a lock-step one (its gathers and
     writes), and the loop is still bound by XLA:CPU's per-kernel overhead, not arithmetic.
     """
