@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from rfvjax.delaunay.basis import refactor
-from rfvjax.delaunay.compaction import flagged_first, take
+from rfvjax.delaunay.compaction import compact_round, take
 from rfvjax.delaunay.lp import Info, LPState, SiteSet, rhs, tolerances
 from rfvjax.delaunay.readout import basis_memberships
 from rfvjax.delaunay.simplex import recover, solve_dual, virtual_start
@@ -188,12 +188,13 @@ def _search_lanes(ss, st, xs, R) -> _Path:
         the new states and the lanes that got one."""
         if M >= P:
             return jax.tree.map(lambda a, o: at_lanes(need, a, o), jax.vmap(_start_block)(ss, st, xb), st), need
-        idx = flagged_first(need, M)
-        got = need[idx]
-        fresh_st = jax.vmap(_start_block)(take(ss, idx), take(st, idx), xb[idx])
-        keep = lambda a, b: jnp.where(jnp.reshape(got, (M,) + (1,) * (b.ndim - 1)), b, a[idx])  # noqa: E731
-        st = jax.tree.map(lambda a, b: a.at[idx].set(keep(a, b)), st, fresh_st)
-        return st, jnp.zeros((P,), bool).at[idx].set(got)
+        def run(sub, idx):  # lanes pulled in only to fill the batch keep their state
+            got = lambda a: jnp.reshape(need[idx], (M,) + (1,) * (a.ndim - 1))  # noqa: E731
+            fresh_st = jax.vmap(_start_block)(take(ss, idx), sub, xb[idx])
+            return jax.tree.map(lambda b, a: jnp.where(got(a), b, a), fresh_st, sub)
+
+        # The gathered lanes are the first M that need it (compaction.flagged_first).
+        return compact_round(st, need, M, run), need & (jnp.cumsum(need) <= M)
 
     def body(c: _Lanes) -> _Lanes:
         xb = jax.vmap(lambda b, k: b[jnp.minimum(k, nb - 1)])(blocks, c.blk)  # (P, R, n)
