@@ -421,6 +421,42 @@ def test_a_cold_solve_from_a_precomputed_start_is_the_same_bits(rule):
     assert int(np.sum(np.asarray(fresh[0].pivots))) > 0  # real solves, not the start returned
 
 
+def test_the_batched_fallback_redoes_only_the_failed_lanes_and_gives_their_bits():
+    """recover_batch gathers its unconverged lanes into a batch of 4, 16 or all 64 here (the
+    smallest that holds them): each lane must get what the fallback over the whole batch gives
+    (recover vmapped, i.e. recover_batch before the gathering), bit for bit, whichever batch
+    ran it, with one site set per lane and shared; converged lanes come back untouched."""
+    from rfvjax.delaunay import simplex
+
+    rng = np.random.default_rng(12)
+    B, K, n = 64, 10, 3
+    sites = jnp.asarray(rng.random((B, K, n)), jnp.float32)
+    active = jnp.asarray(rng.random((B, K)) < 0.8)
+    x = jnp.asarray(rng.random((B, n)), jnp.float32)
+    ss = jax.vmap(lambda s, a: delaunay.build(s, a))(sites, active)
+    one = jax.tree.map(lambda a: a[0], ss)
+
+    @jax.jit
+    def both(failed):
+        out = {}
+        for name, sset, axis in (("own", ss, 0), ("shared", one, None)):
+            warm = jax.vmap(lambda s, q: simplex.solve_dual(s, simplex.solve_primal(s, q), q), (axis, 0))(sset, x)
+            warm = warm._replace(converged=warm.converged & ~failed, xB=jnp.where(failed[:, None], 7.0, warm.xB))
+            out[name] = (simplex.recover_batch(sset, warm, x, shared_sites=axis is None),
+                         jax.vmap(simplex.recover, (axis, 0, 0))(sset, warm, x), warm)
+        return out
+
+    for count in (0, 1, 3, 4, 5, 16, 17, 64):  # every branch and both edges of each
+        failed = np.zeros(B, bool)
+        failed[rng.permutation(B)[:count]] = True
+        for name, (got, want, warm) in both(jnp.asarray(failed)).items():
+            for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"{name}, {count} failed")
+            assert bool(jnp.all(got.converged)), (name, count)
+            np.testing.assert_array_equal(np.asarray(got.xB)[~failed], np.asarray(warm.xB)[~failed])
+            assert not np.any(np.asarray(got.xB)[failed] == 7.0)  # the failed lanes were redone
+
+
 @pytest.mark.parametrize("rule", delaunay.OUT_OF_HULL)
 def test_a_dual_solve_ending_on_a_non_delaunay_simplex_is_not_converged(rule):
     """Primal feasible is not optimal. Rounding at the ratio test's tolerances can walk a long

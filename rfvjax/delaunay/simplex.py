@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from rfvjax.delaunay.basis import dual_feasible, is_basic, lex_argmin, lex_clamp, lex_negative, pivot, refactor
-from rfvjax.delaunay.compaction import sized_rounds, take
+from rfvjax.delaunay.compaction import compact_round, sized_rounds, take
 from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances
 from rfvjax.ordered import matvec, vecmat
 
@@ -225,6 +225,32 @@ def recover(ss: SiteSet, st: LPState, x, start: LPState | None = None) -> LPStat
 def recover_batch(ss: SiteSet, st: LPState, x, *, shared_sites: bool = False) -> LPState:
     """:func:`recover` for a batch (leading axis of st, x, and of ss unless ``shared_sites``:
     then one site set serves every lane) behind one batch-level branch, so the common case
-    (every lane converged) costs a reduction, not a primal set-up per lane."""
+    (every lane converged) costs a reduction, not a primal set-up per lane.
+
+    The lanes that need it are gathered into the smallest of B, B/4, B/16, ... (never fewer than
+    two) lanes that holds them, and only that batch runs the cold solve: a closed loop over a
+    thousand lanes usually has one or two to redo, and the vmapped solve costs every lane of its
+    batch a primal set-up and every pivot of the slowest lane. Under the simulator's noise the
+    a-priori Khepera controllers left a lane unconverged at a growing share of their steps, and
+    each such step paid the cold solve for all lanes (``benchmarks/RESULTS.md``). Each lane's
+    result is the same bits in any batch of two or more (:mod:`rfvjax.ordered`), and the lanes
+    pulled in only to fill the batch are converged, so :func:`primal_fallback` returns them as
+    they are.
+    """
+    B = st.converged.shape[0]
     fallback = jax.vmap(primal_fallback, in_axes=(None if shared_sites else 0, 0, 0))
-    return jax.lax.cond(jnp.all(st.converged), lambda: st, lambda: fallback(ss, st, x))
+    # A batch of one would be squeezed away and compiled to other bits (compaction.sized_rounds).
+    sizes = sorted({B >> (2 * j) for j in range(1, 8) if B >> (2 * j) >= 2} | {B})
+    todo = ~st.converged
+
+    def branch(M):
+        if M == B:
+            return lambda: fallback(ss, st, x)
+        run = lambda lanes, idx: fallback(ss if shared_sites else take(ss, idx), lanes, x[idx])  # noqa: E731
+        return lambda: compact_round(st, todo, M, run)
+
+    if len(sizes) == 1:
+        return jax.lax.cond(jnp.any(todo), branch(B), lambda: st)
+    n_bad = jnp.sum(todo, dtype=jnp.int32)
+    j = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), n_bad)
+    return jax.lax.cond(n_bad > 0, lambda: jax.lax.switch(j, [branch(M) for M in sizes]), lambda: st)
