@@ -163,6 +163,8 @@ def solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 5
     run = lambda tab, idx: jax.vmap(lambda t: _tableau_run(ss, t, MAX_DUAL_PIVOTS))(tab)  # noqa: E731
     tab = finish_lanes(tab, todo, max(1, Q // 4), 2, run)
     st = jax.vmap(lambda t, s0, q: _tableau_finish(ss, t, s0, q))(tab, start, qs)
-    st = recover_batch(ss, st, qs, shared_sites=True)  # the fallback's set-up only where needed
+    # The fallback's set-up only where needed; one batch size: a rare fallback is not worth the
+    # compile time of gathered ones in a one-off call.
+    st = recover_batch(ss, st, qs, shared_sites=True, levels=1)
     primal = lambda: jax.vmap(lambda q: solve_primal(ss, q))(qs)  # noqa: E731
     return jax.lax.cond(jnp.any(anchors.valid), lambda: st, primal)

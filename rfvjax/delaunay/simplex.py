@@ -222,17 +222,19 @@ def recover(ss: SiteSet, st: LPState, x, start: LPState | None = None) -> LPStat
     return jax.lax.cond(st.converged, lambda: st, lambda: primal_fallback(ss, st, x, start))
 
 
-def recover_batch(ss: SiteSet, st: LPState, x, *, shared_sites: bool = False) -> LPState:
+def recover_batch(ss: SiteSet, st: LPState, x, *, shared_sites: bool = False, levels: int = 3) -> LPState:
     """:func:`recover` for a batch (leading axis of st, x, and of ss unless ``shared_sites``:
     then one site set serves every lane) behind one batch-level branch, so the common case
     (every lane converged) costs a reduction, not a primal set-up per lane.
 
-    The lanes that need it are gathered into the smallest of B, B/4, B/16, ... (never fewer than
-    two) lanes that holds them, and only that batch runs the cold solve: a closed loop over a
-    thousand lanes usually has one or two to redo, and the vmapped solve costs every lane of its
-    batch a primal set-up and every pivot of the slowest lane. Under the simulator's noise the
-    a-priori Khepera controllers left a lane unconverged at a growing share of their steps, and
-    each such step paid the cold solve for all lanes (``benchmarks/RESULTS.md``). Each lane's
+    The lanes that need it are gathered into the smallest of B, B/4, ..., B/4^(levels-1) (never
+    fewer than two) lanes that holds them, and only that batch runs the cold solve: a closed
+    loop over a thousand lanes usually has a few to redo, and the vmapped solve costs every lane
+    of its batch a primal set-up and every pivot of the slowest lane. Each level is one more
+    compiled primal solve, so ``levels=1`` (the whole batch, as before) suits a one-off call
+    whose compile time counts more than a rare fallback (the cold membership search). Under the
+    simulator's noise the a-priori Khepera controllers left a lane unconverged at ~99% of their
+    steps, and each such step paid the cold solve for all lanes (``benchmarks/RESULTS.md``). Each lane's
     result is the same bits in any batch of two or more (:mod:`rfvjax.ordered`), and the lanes
     pulled in only to fill the batch are converged, so :func:`primal_fallback` returns them as
     they are.
@@ -240,7 +242,7 @@ def recover_batch(ss: SiteSet, st: LPState, x, *, shared_sites: bool = False) ->
     B = st.converged.shape[0]
     fallback = jax.vmap(primal_fallback, in_axes=(None if shared_sites else 0, 0, 0))
     # A batch of one would be squeezed away and compiled to other bits (compaction.sized_rounds).
-    sizes = sorted({B >> (2 * j) for j in range(1, 8) if B >> (2 * j) >= 2} | {B})
+    sizes = sorted({B >> (2 * j) for j in range(1, levels) if B >> (2 * j) >= 2} | {B})
     todo = ~st.converged
 
     def branch(M):
