@@ -6,7 +6,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["take", "flagged_first", "compact_round", "finish_lanes", "sized_rounds"]
+__all__ = ["take", "flagged_first", "compact_round", "finish_lanes", "batch_sizes", "in_smallest_batch",
+           "sized_rounds"]
+
 
 def take(tree, idx):
     return jax.tree.map(lambda a: a[idx], tree)
@@ -46,31 +48,48 @@ def finish_lanes(tree, todo, M: int, many: int, run):
     return jax.lax.cond(jnp.sum(todo(tree)) > many * M, lambda: run(tree, None), rounds)
 
 
+def batch_sizes(B: int, levels: int, shrink: int = 1) -> list:
+    """The batch sizes B, B/2^shrink, ..., B/2^(shrink (levels-1)), smallest first, never one
+    lane unless B is 1.
+
+    No gathered batch of one: XLA squeezes a batch of one away and compiles other fusions, so a
+    lane's bits could depend on whether it was gathered alone.
+    """
+    return sorted({B >> (shrink * j) for j in range(levels) if B >> (shrink * j) >= 2} | {B})
+
+
+def in_smallest_batch(tree, todo, sizes: list, run):
+    """``run(lanes, idx)`` on the flagged (``todo``) lanes, gathered into a batch of the smallest
+    of ``sizes`` (from :func:`batch_sizes`) that holds them all, and scattered back; ``idx`` is
+    None when that is the whole batch (nothing to gather). Lanes pulled in only to fill the
+    batch must come back from ``run`` as they went in (:func:`compact_round`)."""
+    B = todo.shape[0]
+
+    def branch(M):
+        if M == B:
+            return lambda t: run(t, None)
+        return lambda t: compact_round(t, todo, M, run)
+
+    j = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), jnp.sum(todo, dtype=jnp.int32))
+    return jax.lax.switch(j, [branch(M) for M in sizes], tree)
+
+
 def sized_rounds(tree, todo, run, caps: tuple, levels: int = 6):
     """Runs every unfinished lane (``todo(tree)``) to the end in rounds sized to what is left.
 
     Round r runs the unfinished lanes, gathered, for ``caps[r]`` more steps (``caps[-1]`` for
     every later round) in a batch of the smallest of B, B/2, ..., B/2^(levels-1) lanes that
-    holds them all, never of one lane unless B is 1: ``run(lanes, idx, cap)``, with ``idx`` None
-    for the whole batch. So a round wastes at most half its batch on finished lanes, however
-    many lanes are left, where fixed stage sizes fit one pivoting rate only. Each lane's result
-    is the same in any round.
+    holds them all, never of one lane unless B is 1 (:func:`in_smallest_batch`):
+    ``run(lanes, idx, cap)``, with ``idx`` None for the whole batch. So a round wastes at most
+    half its batch on finished lanes, however many lanes are left, where fixed stage sizes fit
+    one pivoting rate only. Each lane's result is the same in any round.
     """
-    B = todo(tree).shape[0]
-    # No gathered batch of one: XLA squeezes a batch of one away and compiles other fusions, so
-    # a lane's bits could depend on whether it finished alone.
-    sizes = sorted({B >> j for j in range(levels) if B >> j >= 2} | {B})
+    sizes = batch_sizes(todo(tree).shape[0], levels)
     cap_of = jnp.asarray(caps, jnp.int32)
-
-    def branch(M):
-        if M == B:  # nothing to gather
-            return lambda t, cap: run(t, None, cap)
-        return lambda t, cap: compact_round(t, todo(t), M, lambda u, idx: run(u, idx, cap))
 
     def body(carry):
         t, r = carry
-        j = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), jnp.sum(todo(t), dtype=jnp.int32))
-        t = jax.lax.switch(j, [branch(M) for M in sizes], t, cap_of[jnp.minimum(r, len(caps) - 1)])
-        return t, r + 1
+        cap = cap_of[jnp.minimum(r, len(caps) - 1)]
+        return in_smallest_batch(t, todo(t), sizes, lambda u, idx: run(u, idx, cap)), r + 1
 
     return jax.lax.while_loop(lambda c: jnp.any(todo(c[0])), body, (tree, jnp.zeros((), jnp.int32)))[0]

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from rfvjax.delaunay.basis import dual_feasible, is_basic, lex_argmin, lex_clamp, lex_negative, pivot, refactor
-from rfvjax.delaunay.compaction import compact_round, sized_rounds, take
+from rfvjax.delaunay.compaction import batch_sizes, in_smallest_batch, sized_rounds, take
 from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances
 from rfvjax.ordered import matvec, vecmat
 
@@ -239,20 +239,14 @@ def recover_batch(ss: SiteSet, st: LPState, x, *, shared_sites: bool = False, le
     pulled in only to fill the batch are converged, so :func:`primal_fallback` returns them as
     they are.
     """
-    B = st.converged.shape[0]
     fallback = jax.vmap(primal_fallback, in_axes=(None if shared_sites else 0, 0, 0))
-    # A batch of one would be squeezed away and compiled to other bits (compaction.sized_rounds).
-    sizes = sorted({B >> (2 * j) for j in range(1, levels) if B >> (2 * j) >= 2} | {B})
     todo = ~st.converged
 
-    def branch(M):
-        if M == B:
-            return lambda: fallback(ss, st, x)
-        run = lambda lanes, idx: fallback(ss if shared_sites else take(ss, idx), lanes, x[idx])  # noqa: E731
-        return lambda: compact_round(st, todo, M, run)
+    def run(lanes, idx):
+        if idx is None:
+            return fallback(ss, lanes, x)
+        return fallback(ss if shared_sites else take(ss, idx), lanes, x[idx])
 
-    if len(sizes) == 1:
-        return jax.lax.cond(jnp.any(todo), branch(B), lambda: st)
-    n_bad = jnp.sum(todo, dtype=jnp.int32)
-    j = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), n_bad)
-    return jax.lax.cond(n_bad > 0, lambda: jax.lax.switch(j, [branch(M) for M in sizes]), lambda: st)
+    # Sizes B, B/4, B/16, ...: each is one more compiled primal solve.
+    sizes = batch_sizes(todo.shape[0], levels, shrink=2)
+    return jax.lax.cond(jnp.any(todo), lambda: in_smallest_batch(st, todo, sizes, run), lambda: st)
