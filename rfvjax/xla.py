@@ -16,6 +16,17 @@ robot's positions after a few steps differ in the last bits between a batch of 6
   once instead of twice (``--xla_cpu_max_isa=AVX`` leaves out the FMA instructions, so every
   loop rounds the same way).
 
+A third setting is for speed alone, and changes no bit: XLA:CPU compiles a ``while_loop`` whose
+body it estimates to move fewer than ``xla_cpu_small_while_loop_byte_threshold`` bytes an
+iteration (1 KiB by default) into one function, and runs any larger one kernel by kernel, each
+with its own dispatch. rfvjax's solvers (the simplex pivots, the warm tracking, the walks, the
+closed loops and the GA around them) are loops of a few hundred tiny kernels an iteration over
+batches bigger than that, so they ran bound by that dispatch, not by arithmetic.
+:data:`LOOP_OPTION` raises the threshold past any loop's size (a backend option, inside
+``--xla_backend_extra_options``): the same programs run 1.2-2x faster (the warm trajectories
+2.0x, the Khepera fitness 1.7x, the plant's 1.5x) and compile no slower, with the same bits on
+every output measured (``benchmarks/RESULTS.md``).
+
 XLA reads ``XLA_FLAGS`` once, when jax first creates its CPU backend, so :func:`configure` must
 run before any array exists; it leaves every flag a user has set alone. It is the one place that
 sets ``XLA_FLAGS``: the commands, the benchmarks, the notebooks and the test suite call it. What
@@ -36,10 +47,14 @@ import stat
 import warnings
 from pathlib import Path
 
-__all__ = ["CACHE_ENV", "CACHE_MAX_BYTES", "DETERMINISTIC_FLAGS", "cache_size", "compile_cache", "compile_clock",
-           "configure", "default_cache_dir", "is_deterministic"]
+__all__ = ["CACHE_ENV", "CACHE_MAX_BYTES", "DETERMINISTIC_FLAGS", "LOOP_OPTION", "cache_size", "compile_cache",
+           "compile_clock", "configure", "default_cache_dir", "is_deterministic"]
 
 DETERMINISTIC_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_max_isa=AVX")
+# Every while loop compiled into one function (see the module's docstring): 1e9 bytes an
+# iteration is past any loop that fits in memory.
+LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold=1000000000"
+_EXTRA = "--xla_backend_extra_options"
 
 
 # Set when configure() added the determinism flags after jax had created its backend, where
@@ -51,7 +66,7 @@ def _name(flag: str) -> str:
     return flag.split("=", 1)[0].lstrip("-")
 
 
-def configure(devices: int | str | None = None, deterministic: bool = True) -> str:
+def configure(devices: int | str | None = None, deterministic: bool = True, fast_loops: bool = True) -> str:
     """Adds rfvjax's settings to ``XLA_FLAGS`` (those the user has not set) and returns it.
 
     Args:
@@ -60,6 +75,8 @@ def configure(devices: int | str | None = None, deterministic: bool = True) -> s
         cores, as XLA:CPU runs one program mostly on one core); None: leave the device count
         alone.
       deterministic: add :data:`DETERMINISTIC_FLAGS`.
+      fast_loops: add :data:`LOOP_OPTION` to ``--xla_backend_extra_options`` (after the
+        user's own options there; a threshold of the user's is kept).
     """
     flags = os.environ.get("XLA_FLAGS", "").split()
     present = {_name(f) for f in flags}
@@ -71,14 +88,32 @@ def configure(devices: int | str | None = None, deterministic: bool = True) -> s
     if devices is not None:
         wanted.append(f"--xla_force_host_platform_device_count={int(devices)}")
     added = [f for f in wanted if _name(f) not in present]
+    flags = flags + added
+    if fast_loops:
+        flags, option = _with_loop_option(flags)
+        added += option
     if added and _backend_started():
         global _LATE
         # Only the determinism flags decide is_deterministic(); a late device count does not.
         _LATE = _LATE or any(f in DETERMINISTIC_FLAGS for f in added)
         warnings.warn(f"jax has already created its backend, so {' '.join(added)} take effect only in a new "
                       "process: call rfvjax.xla.configure() before anything touches jax arrays", stacklevel=2)
-    os.environ["XLA_FLAGS"] = " ".join(flags + added)
+    os.environ["XLA_FLAGS"] = " ".join(flags)
     return os.environ["XLA_FLAGS"]
+
+
+def _with_loop_option(flags: list) -> tuple[list, list]:
+    """``flags`` with :data:`LOOP_OPTION` in its backend options, and what was added (for the
+    late-call warning). The options are one comma-separated flag: the last one XLA reads wins,
+    so the option joins the user's flag rather than a second one."""
+    key = LOOP_OPTION.split("=", 1)[0]
+    for i, f in enumerate(flags):
+        if _name(f) == _EXTRA.lstrip("-"):
+            opts = [o for o in f.split("=", 1)[1].split(",") if o] if "=" in f else []
+            if any(o.split("=", 1)[0] == key for o in opts):
+                return flags, []
+            return flags[:i] + [f"{_EXTRA}={','.join(opts + [LOOP_OPTION])}"] + flags[i + 1:], [LOOP_OPTION]
+    return flags + [f"{_EXTRA}={LOOP_OPTION}"], [f"{_EXTRA}={LOOP_OPTION}"]
 
 
 def _backend_started() -> bool:

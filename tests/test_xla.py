@@ -16,6 +16,79 @@ def test_configure_adds_the_flags_and_keeps_the_users(monkeypatch):
     assert not xla.is_deterministic()  # the user's AVX2 allows FMA: not rfvjax's settings
 
 
+def test_the_loop_option_joins_the_users_backend_options_and_keeps_their_threshold(monkeypatch):
+    monkeypatch.setattr(xla, "_backend_started", lambda: False)
+    opt = "--xla_backend_extra_options="
+    key = xla.LOOP_OPTION.split("=")[0]
+
+    def extra(flags):  # the backend options flag(s) that configure leaves
+        return [f for f in flags.split() if f.startswith(opt)]
+
+    for user, want in (("", [opt + xla.LOOP_OPTION]),
+                       (opt, [opt + xla.LOOP_OPTION]),
+                       (opt + "a=1,b=2", [opt + "a=1,b=2," + xla.LOOP_OPTION]),
+                       (opt + f"a=1,{key}=7", [opt + f"a=1,{key}=7"])):  # the user's threshold wins
+        monkeypatch.setenv("XLA_FLAGS", user)
+        once = xla.configure()
+        assert extra(once) == want, (user, once)
+        assert xla.configure() == once  # a second call changes nothing
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert extra(xla.configure(fast_loops=False)) == []
+
+
+def test_the_loop_option_reaches_xla():
+    """Under conftest's configure() a while loop whose body moves ~8 KB an iteration (past XLA's
+    1 KiB default) is compiled into one function, which XLA marks as a small call."""
+    import jax
+
+    def loop(x):
+        return jax.lax.while_loop(lambda c: c[1] < 10, lambda c: (jnp.sin(c[0]) + jnp.cumsum(c[0]), c[1] + 1),
+                                  (x, 0))[0]
+
+    assert "xla_cpu_small_call" in jax.jit(loop).lower(jnp.ones(1000)).compile().as_text()
+
+
+# A warm trajectory batch, a cold membership batch and a plant fitness, in a fresh process with
+# or without the loop option: prints their bytes.
+_LOOP_BITS = r"""
+import sys
+import numpy as np
+from rfvjax import xla
+xla.configure(fast_loops=sys.argv[1] == "1")
+import jax, jax.numpy as jnp
+from rfvjax import delaunay
+from rfvjax.controller import Controller
+from rfvjax.tasks import plant
+rng = np.random.default_rng(0)
+sites = rng.random((3, 12, 3), dtype=np.float32)
+xs = (rng.dirichlet(np.ones(12), (3, 40)) @ sites[0]).astype(np.float32)
+act = np.arange(12) < 11
+mu_w, _ = jax.vmap(lambda s, x: delaunay.membership_trajectory(s, act, x))(sites, xs)
+mu_c = delaunay.membership(sites[0], act, rng.random((64, 3), dtype=np.float32))
+spec = plant.make_spec(capacity=12)
+pop = Controller(jnp.asarray(sites), jnp.asarray(rng.normal(0, 0.5, (3, 12, 2, 4)), jnp.float32),
+                 jnp.asarray(np.broadcast_to(act, (3, 12))), jnp.zeros((3, 12), bool))
+fit = jax.jit(plant.paper_fitness(spec))(pop)
+print(";".join(np.asarray(a).tobytes().hex() for a in (mu_w, mu_c, fit)))
+"""
+
+
+@pytest.mark.slow
+def test_the_loop_option_changes_no_bit():
+    import subprocess
+    import sys
+
+    def run(fast):
+        r = subprocess.run([sys.executable, "-c", _LOOP_BITS, fast], capture_output=True, text=True, timeout=600,
+                           check=False)
+        assert r.returncode == 0, r.stderr[-3000:]
+        return r.stdout.split()[-1].split(";")
+
+    slow, fast = run("0"), run("1")
+    assert len(slow) == 3 and all(len(a) > 0 for a in slow)
+    assert fast == slow
+
+
 def test_a_call_after_jax_started_warns_and_does_not_count(monkeypatch):
     jnp.zeros(1).block_until_ready()  # jax starts here, with conftest's flags, if it had not yet
     assert xla.is_deterministic() and ordered._fused(jnp)  # conftest configured before jax started
