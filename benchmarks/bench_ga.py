@@ -14,15 +14,24 @@ a generation of a minimal JAX GA costs on this machine, not what rfvjax's operat
 
 from __future__ import annotations
 
-import argparse
-import time
+import os
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+from rfvjax import xla  # noqa: E402  (no backend yet)
 
-from rfvjax import ControllerSpec
-from rfvjax.evolution import GAConfig, default_params, init, make_chunk
+# The commands' settings (rfvjax.xla), for both engines; RFVJAX_XLA_DEFAULTS=1 measures jax's
+# defaults, as every entry before 2026-12-24 did.
+_DEFAULTS = bool(os.environ.get("RFVJAX_XLA_DEFAULTS"))
+xla.configure(deterministic=not _DEFAULTS, fast_loops=not _DEFAULTS)
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from rfvjax import ControllerSpec  # noqa: E402
+from rfvjax.evolution import GAConfig, default_params, init, make_chunk  # noqa: E402
 
 try:
     from benchmarks._record import report, table
@@ -107,7 +116,8 @@ def main(argv=None):
     header = ["case", "population", "capacity x dim", "generations/s (all runs)", "ms/generation", "compile s",
               "vs evosax"]
     report("GA engine throughput (`benchmarks/bench_ga.py`)", table(header, rows),
-           {"fitness": "trivial", "generations per call": a.generations, "repeats": a.repeats}, save=not a.no_record)
+           {"fitness": "trivial", "generations per call": a.generations, "repeats": a.repeats,
+            "xla": "jax defaults" if _DEFAULTS else "rfvjax.xla.configure()"}, save=not a.no_record)
 
 
 if __name__ == "__main__":

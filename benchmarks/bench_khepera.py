@@ -27,8 +27,9 @@ import warnings
 from rfvjax import xla  # noqa: E402  (no backend yet)
 
 # The commands' settings (rfvjax.xla); RFVJAX_XLA_DEFAULTS=1 measures without the determinism flags.
-xla.configure(devices="cores", deterministic=not os.environ.get("RFVJAX_XLA_DEFAULTS"))
-if os.environ.get("RFVJAX_XLA_DEFAULTS"):  # jax's defaults on purpose: make_world's warning says nothing new
+_DEFAULTS = bool(os.environ.get("RFVJAX_XLA_DEFAULTS"))
+xla.configure(devices="cores", deterministic=not _DEFAULTS, fast_loops=not _DEFAULTS)
+if _DEFAULTS:  # jax's defaults on purpose: make_world's warning says nothing new
     warnings.filterwarnings("ignore", message="jax did not start under rfvjax's XLA settings")
 
 import argparse  # noqa: E402

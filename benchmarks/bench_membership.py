@@ -33,7 +33,8 @@ from rfvjax import xla  # noqa: E402  (no backend yet)
 # first), as in bench_plant and bench_khepera; RFVJAX_XLA_DEFAULTS=1 measures jax's defaults. It
 # matters here: without the determinism flags rfvjax's fixed-order products are formed whole
 # (benchmarks/RESULTS.md, 2026-12-24: prepared queries 1.1-3x slower, compiles ~1.3x longer).
-xla.configure(deterministic=not os.environ.get("RFVJAX_XLA_DEFAULTS"))
+_DEFAULTS = bool(os.environ.get("RFVJAX_XLA_DEFAULTS"))
+xla.configure(deterministic=not _DEFAULTS, fast_loops=not _DEFAULTS)
 
 import argparse  # noqa: E402
 import functools  # noqa: E402

@@ -20,7 +20,8 @@ import os
 from rfvjax import xla  # noqa: E402  (no backend yet)
 
 # The commands' settings (rfvjax.xla); RFVJAX_XLA_DEFAULTS=1 measures without the determinism flags.
-xla.configure(devices="cores", deterministic=not os.environ.get("RFVJAX_XLA_DEFAULTS"))
+_DEFAULTS = bool(os.environ.get("RFVJAX_XLA_DEFAULTS"))
+xla.configure(devices="cores", deterministic=not _DEFAULTS, fast_loops=not _DEFAULTS)
 
 import argparse  # noqa: E402
 import time  # noqa: E402
