@@ -23,9 +23,10 @@ with its own dispatch. rfvjax's solvers (the simplex pivots, the warm tracking, 
 closed loops and the GA around them) are loops of a few hundred tiny kernels an iteration over
 batches bigger than that, so they ran bound by that dispatch, not by arithmetic.
 :data:`LOOP_OPTION` raises the threshold past any loop's size (a backend option, inside
-``--xla_backend_extra_options``): the same programs run 1.2-2x faster (the warm trajectories
-2.0x, the Khepera fitness 1.7x, the plant's 1.5x) and compile no slower, with the same bits on
-every output measured (``benchmarks/RESULTS.md``).
+``--xla_backend_extra_options``): the closed loops and solvers run 1.5-2x faster (on one
+device the warm trajectories 1.7x, the plant's fitness 2.0x, the Khepera fitness 2.0x; sharded
+over two, 1.6x and 1.1x; the GA alone is unchanged), with the same bits on every output
+measured (``benchmarks/RESULTS.md``, 2026-12-24).
 
 XLA reads ``XLA_FLAGS`` once, when jax first creates its CPU backend, so :func:`configure` must
 run before any array exists; it leaves every flag a user has set alone. It is the one place that
