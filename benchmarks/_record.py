@@ -11,6 +11,17 @@ from pathlib import Path
 RESULTS = Path(__file__).with_name("RESULTS.md")
 
 
+def configure_xla(devices=None) -> bool:
+    """``rfvjax.xla.configure()`` as the commands run it, or jax's defaults where
+    ``RFVJAX_XLA_DEFAULTS`` is set (every XLA setting of rfvjax's left out); True for the
+    defaults. Call it before jax starts: this module imports no jax at load."""
+    from rfvjax import xla
+
+    defaults = bool(os.environ.get("RFVJAX_XLA_DEFAULTS"))
+    xla.configure(devices=devices, deterministic=not defaults, fast_loops=not defaults)
+    return defaults
+
+
 def table(header, rows) -> str:
     from rfvjax.experiments.common import markdown_table
 

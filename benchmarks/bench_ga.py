@@ -14,14 +14,14 @@ a generation of a minimal JAX GA costs on this machine, not what rfvjax's operat
 
 from __future__ import annotations
 
-import os
-
-from rfvjax import xla  # noqa: E402  (no backend yet)
+try:  # run as a module or as a script from benchmarks/ (neither imports jax: no backend yet)
+    from benchmarks._record import configure_xla, report, table
+except ImportError:  # pragma: no cover
+    from _record import configure_xla, report, table
 
 # The commands' settings (rfvjax.xla), for both engines; RFVJAX_XLA_DEFAULTS=1 measures jax's
 # defaults, as every entry before 2026-12-24 did.
-_DEFAULTS = bool(os.environ.get("RFVJAX_XLA_DEFAULTS"))
-xla.configure(deterministic=not _DEFAULTS, fast_loops=not _DEFAULTS)
+_DEFAULTS = configure_xla()
 
 import argparse  # noqa: E402
 import time  # noqa: E402
@@ -33,10 +33,6 @@ import numpy as np  # noqa: E402
 from rfvjax import ControllerSpec  # noqa: E402
 from rfvjax.evolution import GAConfig, default_params, init, make_chunk  # noqa: E402
 
-try:
-    from benchmarks._record import report, table
-except ImportError:  # run as a script from benchmarks/
-    from _record import report, table
 
 
 def trivial_fitness(pop):

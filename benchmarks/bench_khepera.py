@@ -21,14 +21,15 @@ instead tabulates finished ``rfvjax khepera`` results folders next to the paper'
 
 from __future__ import annotations
 
-import os
 import warnings
 
-from rfvjax import xla  # noqa: E402  (no backend yet)
+try:  # run as a module or as a script from benchmarks/ (neither imports jax: no backend yet)
+    from benchmarks._record import configure_xla, median_time, report, table
+except ImportError:  # pragma: no cover
+    from _record import configure_xla, median_time, report, table
 
-# The commands' settings (rfvjax.xla); RFVJAX_XLA_DEFAULTS=1 measures without the determinism flags.
-_DEFAULTS = bool(os.environ.get("RFVJAX_XLA_DEFAULTS"))
-xla.configure(devices="cores", deterministic=not _DEFAULTS, fast_loops=not _DEFAULTS)
+# The commands' settings (rfvjax.xla); RFVJAX_XLA_DEFAULTS=1 measures jax's defaults.
+_DEFAULTS = configure_xla(devices="cores")
 if _DEFAULTS:  # jax's defaults on purpose: make_world's warning says nothing new
     warnings.filterwarnings("ignore", message="jax did not start under rfvjax's XLA settings")
 
@@ -37,11 +38,6 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 from scipy.spatial import Delaunay  # noqa: E402
-
-try:
-    from benchmarks._record import median_time, report, table
-except ImportError:  # run as a script from benchmarks/
-    from _record import median_time, report, table
 
 
 class ScipyRFV:

@@ -25,16 +25,18 @@ reported apart; times are medians of repeats. Appends the table to benchmarks/RE
 
 from __future__ import annotations
 
-import os
-
-from rfvjax import xla  # noqa: E402  (no backend yet)
+try:  # run as a module or as a script from benchmarks/ (neither imports jax: no backend yet)
+    from benchmarks._record import configure_xla, report, table
+except ImportError:  # pragma: no cover
+    from _record import configure_xla, report, table
 
 # The commands' settings (rfvjax.xla.configure(), which the README tells library users to call
 # first), as in bench_plant and bench_khepera; RFVJAX_XLA_DEFAULTS=1 measures jax's defaults. It
 # matters here: without the determinism flags rfvjax's fixed-order products are formed whole
 # (benchmarks/RESULTS.md, 2026-12-24: prepared queries 1.1-3x slower, compiles ~1.3x longer).
-_DEFAULTS = bool(os.environ.get("RFVJAX_XLA_DEFAULTS"))
-xla.configure(deterministic=not _DEFAULTS, fast_loops=not _DEFAULTS)
+configure_xla()
+
+from rfvjax import xla  # noqa: E402
 
 import argparse  # noqa: E402
 import functools  # noqa: E402
@@ -47,10 +49,6 @@ import numpy as np  # noqa: E402
 from rfvjax.delaunay import membership, membership_trajectory, prepare, query, query_info  # noqa: E402
 from rfvjax.testing import scipy_large_simplex_membership, scipy_membership, scipy_query  # noqa: E402
 
-try:  # run as a script or as a module
-    from benchmarks._record import report, table
-except ImportError:  # pragma: no cover
-    from _record import report, table
 
 
 def smooth_trajectories(rng, sites: np.ndarray, T: int) -> np.ndarray:

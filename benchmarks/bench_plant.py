@@ -15,13 +15,13 @@ benchmarks/RESULTS.md unless --no-record.
 
 from __future__ import annotations
 
-import os
+try:  # run as a module or as a script from benchmarks/ (neither imports jax: no backend yet)
+    from benchmarks._record import configure_xla, median_time, report, table
+except ImportError:  # pragma: no cover
+    from _record import configure_xla, median_time, report, table
 
-from rfvjax import xla  # noqa: E402  (no backend yet)
-
-# The commands' settings (rfvjax.xla); RFVJAX_XLA_DEFAULTS=1 measures without the determinism flags.
-_DEFAULTS = bool(os.environ.get("RFVJAX_XLA_DEFAULTS"))
-xla.configure(devices="cores", deterministic=not _DEFAULTS, fast_loops=not _DEFAULTS)
+# The commands' settings (rfvjax.xla); RFVJAX_XLA_DEFAULTS=1 measures jax's defaults.
+configure_xla(devices="cores")
 
 import argparse  # noqa: E402
 import time  # noqa: E402
@@ -31,10 +31,6 @@ import numpy as np  # noqa: E402
 
 from rfvjax.testing import python_closed_loop  # noqa: E402
 
-try:
-    from benchmarks._record import median_time, report, table
-except ImportError:  # run as a script from benchmarks/
-    from _record import median_time, report, table
 
 def population(rng, P, K=40):
     """GA-like plant controllers: the cube's 8 corners + 0..12 random rules, N(0, 0.5) consequents."""

@@ -24,21 +24,18 @@ benchmarks/RESULTS.md. Rows run one after another: never beside another job when
 
 from __future__ import annotations
 
-import os
+try:  # run as a module or as a script from benchmarks/ (neither imports jax: no backend yet)
+    from benchmarks._record import configure_xla, report
+except ImportError:  # pragma: no cover
+    from _record import configure_xla, report
 
-from rfvjax import xla  # noqa: E402  (no backend yet)
-
-xla.configure(devices="cores", deterministic=not os.environ.get("RFVJAX_XLA_DEFAULTS"))
+configure_xla(devices="cores")  # RFVJAX_XLA_DEFAULTS=1: jax's defaults
 
 import argparse  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-try:
-    from benchmarks._record import report
-except ImportError:  # run as a script from benchmarks/
-    from _record import report
 
 ROWS = ("faithful", "tuned", "shrink", "ft", "ft-sites", "ft-sites-end", "ft-sites-refs", "construction")
 
