@@ -73,16 +73,20 @@ print(";".join(np.asarray(a).tobytes().hex() for a in (mu_w, mu_c, fit)))
 """
 
 
-@pytest.mark.slow
-def test_the_loop_option_changes_no_bit():
+def _python(code: str, *args: str) -> str:
+    """The standard output of ``code`` run in a fresh Python process (its own XLA flags)."""
     import subprocess
     import sys
 
+    r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=600, check=False)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r.stdout
+
+
+@pytest.mark.slow
+def test_the_loop_option_changes_no_bit():
     def run(fast):
-        r = subprocess.run([sys.executable, "-c", _LOOP_BITS, fast], capture_output=True, text=True, timeout=600,
-                           check=False)
-        assert r.returncode == 0, r.stderr[-3000:]
-        return r.stdout.split()[-1].split(";")
+        return _python(_LOOP_BITS, fast).split()[-1].split(";")
 
     slow, fast = run("0"), run("1")
     assert len(slow) == 3 and all(len(a) > 0 for a in slow)
@@ -161,14 +165,8 @@ print(sum(hits), np.asarray(mu).tobytes().hex())
 
 
 def test_a_program_from_the_cache_gives_the_same_bits(tmp_path):
-    import subprocess
-    import sys
-
     def run():
-        r = subprocess.run([sys.executable, "-c", _CACHED_MEMBERSHIP, str(tmp_path / "cache")], capture_output=True,
-                           text=True, timeout=600, check=False)
-        assert r.returncode == 0, r.stderr[-3000:]
-        hits, mu = r.stdout.split()
+        hits, mu = _python(_CACHED_MEMBERSHIP, str(tmp_path / "cache")).split()
         return int(hits), mu
 
     hits1, mu1 = run()
