@@ -278,6 +278,89 @@ def test_batched_runs_sharded_equal_unsharded():
     assert not np.array_equal(np.asarray(s1.population.sites[0]), np.asarray(s1.population.sites[1]))
 
 
+# ---------------------------------------------------------------- evaluation in blocks, copies skipped
+def test_same_bits_tells_signed_zeros_apart_and_nans_alike():
+    from rfvjax.evolution.evolve import _same_bits
+
+    nan = jnp.float32(jnp.nan)
+    a = {"x": jnp.array([[0.0, nan], [1.0, 2.0], [0.0, 1.0]]), "m": jnp.array([True, False, True])}
+    b = {"x": jnp.array([[-0.0, nan], [1.0, 2.0], [0.0, 1.0]]), "m": jnp.array([True, False, False])}
+    assert _same_bits(a, b).tolist() == [False, True, False]
+
+
+@settings(max_examples=20, deadline=None)
+@given(B=st.integers(2, 24), M=st.integers(2, 9), seed=st.integers(0, 2**16))
+def test_blocks_evaluate_the_flagged_lanes_only_and_keep_the_known_values(B, M, seed):
+    from rfvjax.evolution.evolve import _in_blocks
+
+    rng = np.random.default_rng(seed)
+    todo = rng.random(B) < rng.random()
+    vals, known = rng.standard_normal((2, B)).astype(np.float32)
+    blocks = []
+
+    def evaluate(keys, x):
+        jax.debug.callback(lambda v: blocks.append(v.shape[0]), x)
+        return x * 2.0  # exact: any wrong lane or slot shows
+
+    keys = jax.random.split(jax.random.key(0), B)
+    got = jax.jit(lambda k, x, t, f: _in_blocks(evaluate, k, x, t, f, M))(keys, vals, todo, known)
+    jax.effects_barrier()
+    np.testing.assert_array_equal(np.asarray(got), np.where(todo, vals * 2.0, known))
+    assert blocks == [M] * -(-int(todo.sum()) // M)  # as many blocks of M as the flagged lanes need
+
+
+@pytest.mark.slow
+def test_sources_name_the_individual_each_slot_copies():
+    from rfvjax.evolution.ga import ask_with_sources, tell
+
+    zero = jnp.float32(0.0)
+    still = PARAMS._replace(p_crossover=zero, p_mutation=zero, p_add=zero, p_delete=zero)
+    state = init(jax.random.key(1), CFG1, PARAMS)
+    pop, state, src = ask_with_sources(jax.random.key(2), state, still, CFG1)
+    assert np.asarray(src).tolist() == list(range(CFG1.pop_size))  # generation 0: the slots themselves
+    state, _ = tell(jax.random.key(3), pop, fitness1(pop), state, still, CFG1)
+    for params, copies in ((still, CFG1.pop_size), (PARAMS, None)):
+        new, _, src = ask_with_sources(jax.random.key(4), state, params, CFG1)
+        assert int(src[0]) == int(jnp.argmin(state.fitness))  # the elite
+        same = [all(np.array_equal(np.asarray(a[j]), np.asarray(b[int(src[j])]))
+                    for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(state.population))) for j in range(len(src))]
+        if copies:
+            assert all(same)  # no operator ran: every slot is its source
+        else:
+            assert same[0] and 0 < sum(same) < CFG1.pop_size  # the paper's rates: some copies, mostly not
+
+
+@pytest.mark.slow
+def test_blocks_skip_the_copies_and_change_no_bit():
+    blocks = []
+
+    def counted(pop):
+        jax.debug.callback(lambda v: blocks.append(v.shape[0]), pop.sites[:, 0, 0])
+        return fitness1(pop)
+
+    kw = dict(generations=6, chunk=3, runs=2, progress=False, shard=False)
+    got = evolve(7, counted, CFG1, eval_batch=2, **kw)
+    jax.effects_barrier()
+    assert_same_bits(got, evolve(7, fitness1, CFG1, eval_batch=None, **kw))
+    B = 2 * CFG1.pop_size
+    assert set(blocks) == {2}
+    # Generation 0 evaluates all 60; every later one skips at least each run's elite.
+    assert 2 * len(blocks) <= B + 5 * (B - 2)
+    # A keyed (noisy) fitness changes every generation: nothing is skipped, and no bit moves.
+    blocks.clear()
+
+    def keyed(keys, pop):
+        jax.debug.callback(lambda v: blocks.append(v.shape[0]), pop.sites[:, 0, 0])
+        return probe(keys, pop)
+
+    got = evolve(7, keyed, CFG1, eval_batch=2, keyed=True, **kw)
+    jax.effects_barrier()
+    assert 2 * len(blocks) == 6 * B
+    assert_same_bits(got, evolve(7, probe, CFG1, eval_batch=None, keyed=True, **kw))
+    with pytest.raises(ValueError, match="eval_batch"):
+        evolve(7, fitness1, CFG1, eval_batch=1, **kw)
+
+
 @pytest.mark.slow
 def test_checkpoint_resume_is_bit_identical(tmp_path):
     path = tmp_path / "ga.npz"

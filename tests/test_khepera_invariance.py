@@ -27,7 +27,9 @@ _fit = jax.jit(FITNESS)
 @functools.lru_cache(maxsize=1)
 def _evolved():
     cfg = GAConfig(SPEC, pop_size=6, maximize=True, init_rules=(7, 10))
-    return [evolve(3, FITNESS, cfg, generations=3, chunk=3, runs=2, progress=False, shard=sh) for sh in (True, False)]
+    # Sharded, in blocks of 4 lanes without the copies; unsharded, in one batch (same bits).
+    return [evolve(3, FITNESS, cfg, generations=3, chunk=3, runs=2, progress=False, shard=sh, eval_batch=b)
+            for sh, b in ((True, 4), (False, None))]
 
 
 def test_settings_are_in_force():
@@ -35,7 +37,7 @@ def test_settings_are_in_force():
 
 
 @pytest.mark.slow
-def test_evolve_sharded_equals_one_device_bit_for_bit():
+def test_evolve_sharded_in_blocks_equals_one_device_one_batch_bit_for_bit():
     (s1, h1), (s2, h2) = _evolved()
     assert len(s1.population.sites.sharding.device_set) == 2
     assert_same_bits((s1, h1), (s2, h2))

@@ -264,12 +264,15 @@ def _evolved():
     each) and not; the plant's own fitness on a short horizon."""
     fit = plant.population_rms(SPEC, plant.reference()[:60])
     cfg = GAConfig(SPEC, pop_size=16, init_rules=(4, 12))
-    runs = [evolve(1, fit, cfg, generations=4, chunk=2, runs=2, progress=False, shard=sh) for sh in (True, False)]
+    # Sharded: one run per device, evaluated 4 lanes at a time without its copies; unsharded:
+    # both runs' 32 individuals in one batch. The same bits are expected of both.
+    runs = [evolve(1, fit, cfg, generations=4, chunk=2, runs=2, progress=False, shard=sh, eval_batch=b)
+            for sh, b in ((True, 4), (False, None))]
     return fit, runs
 
 
 @pytest.mark.slow
-def test_evolve_sharded_over_two_devices_equals_one_device_bit_for_bit():
+def test_evolve_sharded_in_blocks_equals_one_device_one_batch_bit_for_bit():
     assert jax.device_count() == 2  # conftest forces two host devices
     _, ((s1, h1), (s2, h2)) = _evolved()
     assert len(s1.population.sites.sharding.device_set) == 2  # really one run per device

@@ -16,7 +16,8 @@ from rfvjax import delaunay
 from rfvjax.controller import Controller
 from rfvjax.evolution import checkpoint as ckpt
 from rfvjax.evolution.finetune import FinetuneConfig, finetune
-from rfvjax.evolution.ga import GAConfig, GAParams, ask, default_params, init, revise, tell
+from rfvjax.delaunay.compaction import flagged_first, take
+from rfvjax.evolution.ga import GAConfig, GAParams, ask_with_sources, default_params, init, revise, tell
 from rfvjax.evolution.schedule import MutationSchedule
 from rfvjax.ordered import first, twice
 
@@ -52,9 +53,68 @@ def per_device(fn, devices: int):
     return jax.shard_map(fn, mesh=_runs_mesh(devices), in_specs=spec, out_specs=spec, check_vma=False)
 
 
+# eval_batch="auto" (see make_chunk): a device's batch in about EVAL_BLOCKS blocks, of no fewer
+# than EVAL_MIN lanes. Measured on the 2-core CPU (benchmarks/RESULTS.md, 2026-12-24): the plant's
+# 1,250 lanes per device in blocks of 128-160, and Khepera's 250 in blocks of 32, cost 0.85x the
+# one-batch evaluation; blocks of 64 of Khepera's 250 (four blocks, no copy left out) 1.03x.
+EVAL_BLOCKS = 8
+EVAL_MIN = 32
+
+
+def block_size(eval_batch, B: int) -> int | None:
+    """Lanes per fitness call for a batch of B under ``eval_batch`` (None: the whole batch)."""
+    M = max(EVAL_MIN, -(-B // EVAL_BLOCKS)) if eval_batch == "auto" else eval_batch
+    return None if M is None or M >= B else M
+
+
+def _same_bits(a, b):
+    """(B,) whether each lane of ``a`` is bit for bit that of ``b`` (every leaf; -0.0 is not
+    0.0, and a NaN is equal to the same NaN)."""
+
+    def leaf(x, y):
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            x, y = (jax.lax.bitcast_convert_type(v, jnp.dtype(f"int{8 * x.dtype.itemsize}")) for v in (x, y))
+        return jnp.all((x == y).reshape(x.shape[0], -1), axis=1)
+
+    return functools.reduce(jnp.logical_and, jax.tree.leaves(jax.tree.map(leaf, a, b)))
+
+
+def _in_blocks(evaluate, keys, pop, todo, known, M: int):
+    """The fitness of B individuals: ``known`` where ``todo`` is False, and ``evaluate`` on the
+    ``todo`` ones, gathered (in order) into blocks of M lanes, as many as they need, in a
+    ``while_loop``. Each lane's fitness is the same bits in any batch of two or more
+    (rfvjax.ordered), so blocking changes no number; lanes that only fill a block are evaluated
+    and thrown away."""
+    B = todo.shape[0]
+    Bp = -(-B // M) * M
+    # A permutation of Bp slots: the lanes to evaluate first, then the others, then padding
+    # slots past the end (evaluated on lane B - 1's genome and thrown away).
+    order = jnp.concatenate([flagged_first(todo, B), jnp.arange(B, Bp, dtype=jnp.int32)])
+    live = jnp.concatenate([todo, jnp.zeros((Bp - B,), bool)])
+    count = jnp.sum(todo, dtype=jnp.int32)
+
+    def block(carry):
+        i, fit = carry
+        slots = jax.lax.dynamic_slice(order, (i * M,), (M,))
+        lanes = jnp.minimum(slots, B - 1)
+        f = evaluate(keys[lanes], take(pop, lanes))
+        return i + 1, fit.at[slots].set(jnp.where(live[slots], f, fit[slots]), unique_indices=True)
+
+    fit0 = jnp.concatenate([known, jnp.zeros((Bp - B,), known.dtype)])
+    return jax.lax.while_loop(lambda c: c[0] * M < count, block, (jnp.int32(0), fit0))[1][:B]
+
+
+def _check_eval_batch(eval_batch):
+    # A block of one lane would be squeezed away and compiled to other bits (rfvjax.ordered).
+    ok = eval_batch is None or eval_batch == "auto" or (
+        isinstance(eval_batch, (int, np.integer)) and not isinstance(eval_batch, bool) and eval_batch >= 2)
+    if not ok:
+        raise ValueError(f"eval_batch must be None, 'auto' or an int >= 2, got {eval_batch!r}")
+
+
 @functools.lru_cache(maxsize=64)
 def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, devices: int = 1,
-               keyed: bool = False):
+               keyed: bool = False, eval_batch: int | str | None = "auto"):
     """A jitted function advancing the carry (state, params, key) by ``length`` generations.
 
     With ``runs`` the carry has a leading runs axis: ``ask`` and ``tell`` are vmapped over it,
@@ -69,9 +129,21 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
     numbers within a generation) and new every generation. It is folded from the generation's
     ``tell`` key, so the GA's own stream, and every unkeyed run, stays what it was.
 
+    With ``eval_batch`` M (an int >= 2, less than the batch; "auto": a device's batch in about 8
+    blocks of at least 32 lanes) a generation's individuals are evaluated M at a time, and those
+    that are a copy of their source in the last population
+    (:func:`~rfvjax.evolution.ga.ask_with_sources`: the same bits, so the same fitness) are not
+    evaluated again, unless ``keyed``. The fitness values are the same bits as evaluating
+    everything at once, since a lane's fitness does not depend on the batch around it (what
+    :mod:`rfvjax.ordered` is for, and a task's fitness must honour); the work is not. On the
+    plant task's closed loop, 1,250 lanes cost more per lane in one batch than in blocks of
+    ~150 (their working set outgrows the CPU's caches), and ~13% of a generation are copies.
+    None evaluates the whole batch in one call, and so does a block as large as the batch.
+
     Cached on its (hashable) arguments, so repeated ``evolve`` calls with the same fitness
     function and configuration compile nothing new.
     """
+    _check_eval_batch(eval_batch)
 
     def eval_keys(k_tell, P):
         return jnp.broadcast_to(jax.random.fold_in(k_tell, EVAL_STREAM), (P,))
@@ -79,11 +151,20 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
     def evaluate(keys, pop):
         return fitness_fn(keys, pop) if keyed else fitness_fn(pop)
 
-    def flat_fitness(k_tell, pop, real):
+    def known_fitness(state, pop, sources):
+        """(P,) whether each slot is a copy of its source, and the source's fitness."""
+        copy = _same_bits(pop, take(state.population, sources)) & (state.generation > 0) & (not keyed)
+        return copy, state.fitness[sources]
+
+    def fitness(keys, pop, copy, known):
+        M = block_size(eval_batch, copy.shape[0])
+        return evaluate(keys, pop) if M is None else _in_blocks(evaluate, keys, pop, ~copy, known, M)
+
+    def flat_fitness(k_tell, pop, real, copy, known):
         # Only the first ``real`` runs are evaluated: the others are copies (see chunk).
-        first = jax.tree.map(lambda a: a[:real].reshape((-1,) + a.shape[2:]), pop)
+        flat = lambda a: a[:real].reshape((-1,) + a.shape[2:])  # noqa: E731
         keys = jax.vmap(lambda k: eval_keys(k, pop.sites.shape[1]))(k_tell[:real]).reshape(-1)
-        fit = evaluate(keys, first).reshape(real, -1)
+        fit = fitness(keys, jax.tree.map(flat, pop), flat(copy), flat(known)).reshape(real, -1)
         R = pop.sites.shape[0]
         return fit if R == real else jnp.concatenate([fit] * (R // real))
 
@@ -91,13 +172,14 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
         state, params, key = carry
         if not runs:
             key, k_ask, k_tell = jax.random.split(key, 3)
-            pop, state = ask(k_ask, state, params, config)
-            fit = evaluate(eval_keys(k_tell, config.pop_size), pop)
+            pop, state, sources = ask_with_sources(k_ask, state, params, config)
+            fit = fitness(eval_keys(k_tell, config.pop_size), pop, *known_fitness(state, pop, sources))
             state, metrics = tell(k_tell, pop, fit, state, params, config)
             return (state, params, key), metrics
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(key)
-        pop, state = jax.vmap(lambda k, s, p: ask(k, s, p, config))(keys[:, 1], state, params)
-        fit = flat_fitness(keys[:, 2], pop, real or key.shape[0])
+        pop, state, sources = jax.vmap(lambda k, s, p: ask_with_sources(k, s, p, config))(keys[:, 1], state, params)
+        copy, known = jax.vmap(known_fitness)(state, pop, sources)
+        fit = flat_fitness(keys[:, 2], pop, real or key.shape[0], copy, known)
         state, metrics = jax.vmap(lambda k, pp, f, s, p: tell(k, pp, f, s, p, config))(keys[:, 2], pop, fit, state,
                                                                                         params)
         return (state, params, keys[:, 0]), metrics
@@ -168,7 +250,7 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
            generations: int = 100, *, runs: int | None = None, chunk: int = 10, apriori: Controller | None = None,
            checkpoint: str | Path | None = None, resume: bool = False, progress: bool = True, shard: bool = True,
            finetune: FinetuneConfig | None = None, task: dict | None = None,
-           schedule: MutationSchedule | None = None, keyed: bool = False):
+           schedule: MutationSchedule | None = None, keyed: bool = False, eval_batch: int | str | None = "auto"):
     """Runs the GA.
 
     Args:
@@ -202,6 +284,10 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         ``best_fitness`` is the best single noisy evaluation ever seen, biased upwards: score
         the returned best anew under fresh keys. Bit-identical on resume like any run; not
         with ``finetune``, whose gradients need a fixed fitness.
+      eval_batch: individuals per fitness call: "auto" (a device's batch in about 8 blocks of
+        at least 32), an int >= 2, or None (the whole batch at once); in blocks, copies of
+        evaluated individuals are not evaluated again (see :func:`make_chunk`).
+        It changes the cost, not the results (no number moves); it is not part of a checkpoint.
 
     Returns:
       (final carry state, history): ``state`` is a :class:`GAState` (with a leading runs axis
@@ -212,6 +298,7 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
         raise ValueError("generations and chunk must be >= 1")
     if runs is not None and runs < 1:
         raise ValueError("runs must be >= 1")
+    _check_eval_batch(eval_batch)
     if keyed and finetune is not None:
         raise ValueError("finetune needs a fixed fitness; a keyed (noisy) fitness_fn changes every generation")
     session_start = time.perf_counter()
@@ -264,7 +351,7 @@ def evolve(key, fitness_fn: Callable[[Controller], jax.Array], config: GAConfig,
             p = per_run(jax.tree.map(jnp.asarray, schedule.apply(params, done, generations)))
             carry = shard_runs((carry[0], p, carry[2]), devices)
         compiled = make_chunk.cache_info().misses
-        step = make_chunk(fitness_fn, config, n, runs is not None, devices, keyed)
+        step = make_chunk(fitness_fn, config, n, runs is not None, devices, keyed, eval_batch)
         clock = None
         if bar is not None and first_chunk and make_chunk.cache_info().misses > compiled:
             # A new chunk compiles before its first generation (minutes for closed-loop tasks):

@@ -30,7 +30,8 @@ from rfvjax.delaunay.compaction import flagged_first
 from rfvjax.evolution import operators as ops
 from rfvjax.ordered import fmean, fsum
 
-__all__ = ["GAConfig", "GAParams", "GAState", "default_params", "init", "ask", "tell", "revise", "diversity"]
+__all__ = ["GAConfig", "GAParams", "GAState", "default_params", "init", "ask", "ask_with_sources", "tell", "revise",
+           "diversity"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,6 +143,20 @@ def _tournament(key, score, size, n):
 
 def ask(key, state: GAState, params: GAParams, config: GAConfig):
     """The next population to evaluate: (population, state)."""
+    new, state, _ = ask_with_sources(key, state, params, config)
+    return new, state
+
+
+def ask_with_sources(key, state: GAState, params: GAParams, config: GAConfig):
+    """:func:`ask`, plus each slot's source: (population, state, sources (P,) int32).
+
+    ``sources[j]`` indexes the individual of ``state.population`` that slot j started from (the
+    elite it copies, or its first parent). A slot that came out of the operators the same bits
+    as its source (a copy: no crossover and no other operator, or one that changed nothing) has
+    its source's fitness when the fitness is deterministic, so it need not be evaluated again
+    (:func:`rfvjax.evolution.make_chunk`). At generation 0 the sources are the slots themselves,
+    whose fitness is not known yet.
+    """
     spec, P, E = config.spec, config.pop_size, config.elites
     score = _score(config, state.fitness)
     n_pairs = (P - E + 1) // 2
@@ -164,9 +179,13 @@ def ask(key, state: GAState, params: GAParams, config: GAConfig):
     kids = _select(u[3] < params.p_delete, dele, kids)
     elite_idx = jnp.argsort(-score)[:E]
     new = jax.tree.map(lambda e, k: jnp.concatenate([e[elite_idx], k[: P - E]]), state.population, kids)
+    # Each kid's first parent: crossover's first child (and a copy) comes from the pair's first
+    # parent, the second child from its second; the operators after it keep the slots.
+    sources = jnp.concatenate([elite_idx, parents[:, 0], parents[:, 1]])[:P].astype(jnp.int32)
     # Generation 0: evaluate the initial population itself.
-    new = _select(jnp.broadcast_to(state.generation == 0, (P,)), state.population, new)
-    return new, state
+    gen0 = state.generation == 0
+    new = _select(jnp.broadcast_to(gen0, (P,)), state.population, new)
+    return new, state, jnp.where(gen0, jnp.arange(P, dtype=jnp.int32), sources)
 
 
 def _add_some(key, kids, want, spec):
