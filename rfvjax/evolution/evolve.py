@@ -53,8 +53,8 @@ def per_device(fn, devices: int):
     return jax.shard_map(fn, mesh=_runs_mesh(devices), in_specs=spec, out_specs=spec, check_vma=False)
 
 
-# eval_batch="auto" (see make_chunk): a device's batch in about EVAL_BLOCKS blocks, of no fewer
-# than EVAL_MIN lanes. Measured on the 2-core CPU (benchmarks/RESULTS.md, 2026-12-24): the plant's
+# eval_batch="auto" (see make_chunk): a device's batch in EVAL_BLOCKS blocks, if they hold at
+# least EVAL_MIN lanes each (else in one). Measured on the 2-core CPU (benchmarks/RESULTS.md, 2026-12-24): the plant's
 # 1,250 lanes per device in blocks of 128-160, and Khepera's 250 in blocks of 32, cost 0.85x the
 # one-batch evaluation; blocks of 64 of Khepera's 250 (four blocks, no copy left out) 1.03x.
 EVAL_BLOCKS = 8
@@ -63,7 +63,10 @@ EVAL_MIN = 32
 
 def block_size(eval_batch, B: int) -> int | None:
     """Lanes per fitness call for a batch of B under ``eval_batch`` (None: the whole batch)."""
-    M = max(EVAL_MIN, -(-B // EVAL_BLOCKS)) if eval_batch == "auto" else eval_batch
+    M = -(-B // EVAL_BLOCKS) if eval_batch == "auto" else eval_batch
+    if eval_batch == "auto" and M < EVAL_MIN:
+        # Small batches: blocks would cost more in loop overhead than the copies they leave out.
+        return None
     return None if M is None or M >= B else M
 
 
@@ -156,15 +159,19 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
         copy = _same_bits(pop, take(state.population, sources)) & (state.generation > 0) & (not keyed)
         return copy, state.fitness[sources]
 
-    def fitness(keys, pop, copy, known):
-        M = block_size(eval_batch, copy.shape[0])
-        return evaluate(keys, pop) if M is None else _in_blocks(evaluate, keys, pop, ~copy, known, M)
+    def fitness(keys, pop, known):
+        """``known()`` gives (copy, known fitness), computed only when blocks can use it."""
+        M = block_size(eval_batch, keys.shape[0])
+        if M is None:
+            return evaluate(keys, pop)
+        copy, fit = known()
+        return _in_blocks(evaluate, keys, pop, ~copy, fit, M)
 
-    def flat_fitness(k_tell, pop, real, copy, known):
+    def flat_fitness(k_tell, pop, real, known):
         # Only the first ``real`` runs are evaluated: the others are copies (see chunk).
         flat = lambda a: a[:real].reshape((-1,) + a.shape[2:])  # noqa: E731
         keys = jax.vmap(lambda k: eval_keys(k, pop.sites.shape[1]))(k_tell[:real]).reshape(-1)
-        fit = fitness(keys, jax.tree.map(flat, pop), flat(copy), flat(known)).reshape(real, -1)
+        fit = fitness(keys, jax.tree.map(flat, pop), lambda: jax.tree.map(flat, known())).reshape(real, -1)
         R = pop.sites.shape[0]
         return fit if R == real else jnp.concatenate([fit] * (R // real))
 
@@ -173,13 +180,13 @@ def make_chunk(fitness_fn: Callable, config: GAConfig, length: int, runs: bool, 
         if not runs:
             key, k_ask, k_tell = jax.random.split(key, 3)
             pop, state, sources = ask_with_sources(k_ask, state, params, config)
-            fit = fitness(eval_keys(k_tell, config.pop_size), pop, *known_fitness(state, pop, sources))
+            fit = fitness(eval_keys(k_tell, config.pop_size), pop, lambda: known_fitness(state, pop, sources))
             state, metrics = tell(k_tell, pop, fit, state, params, config)
             return (state, params, key), metrics
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(key)
         pop, state, sources = jax.vmap(lambda k, s, p: ask_with_sources(k, s, p, config))(keys[:, 1], state, params)
-        copy, known = jax.vmap(known_fitness)(state, pop, sources)
-        fit = flat_fitness(keys[:, 2], pop, real or key.shape[0], copy, known)
+        fit = flat_fitness(keys[:, 2], pop, real or key.shape[0],
+                           lambda: jax.vmap(known_fitness)(state, pop, sources))
         state, metrics = jax.vmap(lambda k, pp, f, s, p: tell(k, pp, f, s, p, config))(keys[:, 2], pop, fit, state,
                                                                                         params)
         return (state, params, keys[:, 0]), metrics
