@@ -2,7 +2,7 @@
 
 import pytest
 
-from benchmarks import bench_membership
+from benchmarks import bench_evaluation, bench_membership
 from benchmarks._record import record, report, table
 
 
@@ -35,3 +35,12 @@ def test_report_prints_and_records_only_when_asked(tmp_path, capsys):
     report("kept", "| b |", {"k": 1}, path=path)
     assert capsys.readouterr().out == "| b |\n"
     assert "## kept" in path.read_text() and "k=1" in path.read_text()
+
+
+@pytest.mark.slow
+def test_evaluation_benchmark_smoke():
+    # Two plant runs (one per device, 50 lanes): one batch against blocks of 8 without the copies;
+    # the script itself raises if a result differs.
+    rows, meta = bench_evaluation.run("plant", (None, 8), chunks=2, length=2, runs=2)
+    assert [r[:2] for r in rows] == [["None", "50 (one batch)"], ["8", "8 of 50"]]
+    assert meta["devices"] == 2 and rows[0][-1] == "1.00x"

@@ -316,7 +316,7 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
           + f", on {len(jax.devices())} "
           f"{jax.devices()[0].platform} device(s); results go to {out.resolve()}")
     bound = sim.fitness_bound(train, steps)  # after the banner: a few seconds of ray casts
-    compile_s = compile_clock()
+    compile_s, started = compile_clock(), time.perf_counter()
     # A frozen-noise task records only its level, as it did before redrawn noise existed.
     task = None if not noisy else {**({"sensor_noise": sensor_noise} if sensor_noise else {}),
                                    **({"simulator_noise": True} if simulator_noise else {}),
@@ -385,7 +385,10 @@ def run(out="results/khepera", *, runs: int = REDUCED["runs"], generations: int 
         table += "\n" + comparison_line(summary["comparison"]) + "\n"
     atomic_write(out / "table.md", table)
     print(table)
-    print(f"wall time {summary['wall_time_s']:.0f} s (compiling {compile_s:.0f} s); wrote {out / 'summary.json'}, "
+    # The GAs' wall time and the whole experiment's (its re-evaluations and figures too), which
+    # the compile time belongs to: compiling can take longer than the GAs themselves.
+    print(f"GA wall time {summary['wall_time_s']:.0f} s; the experiment {time.perf_counter() - started:.0f} s, "
+          f"of it compiling {compile_s:.0f} s; wrote {out / 'summary.json'}, "
           f"table.md, {', '.join(f'best_{c}.json' for c in conditions)}, fitness_curves.png, trajectory.png, "
           f"internal_unit.png")
     return summary
