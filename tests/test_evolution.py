@@ -288,6 +288,18 @@ def test_same_bits_tells_signed_zeros_apart_and_nans_alike():
     assert _same_bits(a, b).tolist() == [False, True, False]
 
 
+def test_auto_blocks_split_large_batches_only():
+    from rfvjax.evolution.evolve import block_size
+
+    # A single run's 50 and four runs' 200 stay one batch; Khepera's 250 and the plant's 1,250
+    # lanes per device go in 8 blocks; a block as large as the batch is the batch.
+    assert [block_size("auto", B) for B in (50, 200, 250, 1250)] == [None, None, 32, 157]
+    assert (block_size(4, 16), block_size(16, 16), block_size(None, 16)) == (4, None, None)
+    for bad in (1, 0, True, 2.5, "all"):
+        with pytest.raises(ValueError, match="eval_batch"):
+            evolve(0, fitness1, CFG1, generations=1, eval_batch=bad, progress=False)
+
+
 @settings(max_examples=20, deadline=None)
 @given(B=st.integers(2, 24), M=st.integers(2, 9), seed=st.integers(0, 2**16))
 def test_blocks_evaluate_the_flagged_lanes_only_and_keep_the_known_values(B, M, seed):
