@@ -54,9 +54,9 @@ def per_device(fn, devices: int):
 
 
 # eval_batch="auto" (see make_chunk): a device's batch in EVAL_BLOCKS blocks, if they hold at
-# least EVAL_MIN lanes each (else in one). Measured on the 2-core CPU (benchmarks/RESULTS.md, 2026-12-24): the plant's
-# 1,250 lanes per device in blocks of 128-160, and Khepera's 250 in blocks of 32, cost 0.85x the
-# one-batch evaluation; blocks of 64 of Khepera's 250 (four blocks, no copy left out) 1.03x.
+# least EVAL_MIN lanes each (else in one). Measured on the 2-core CPU (benchmarks/RESULTS.md,
+# 2026-12-24): the plant's GA 1.13x faster with 157 of its 1,250 lanes per device, Khepera's
+# 1.18x with 32 of its 250; blocks of 64 of Khepera's 250 (four blocks, no copy left out) 0.97x.
 EVAL_BLOCKS = 8
 EVAL_MIN = 32
 
