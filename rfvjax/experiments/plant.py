@@ -130,10 +130,9 @@ def run(out="results/plant", *, runs: int = 50, generations: int = 1200, seed: i
                                              chunk=chunk, finetune=finetune, resume=resume, progress=progress,
                                              task={"train_references": train_references} if train_references else None,
                                              params=params, schedule=schedule)
-    train_fit, best_fit, held_fit, i, best, curves = _analyse(spec, state, hist, train_references)
+    train_fit, best_fit, held_fit, i, best, curves, track = _analyse(spec, state, hist, train_references)
     rules.save(out / "best_rules.json", spec, best, names=NAMES,
                description=f"best of {runs} runs x {generations} generations ({label}); RMS {best_fit[i]:.5f}")
-    track = _reevaluate(spec, best)
     _figures(out, label, runs, curves, track)
     _diversity_figure(out, label, hist)
     summary = _summary(label, config, finetune, seed=seed, runs=runs, generations=generations, best_fit=best_fit,
@@ -165,45 +164,47 @@ def _protocol(out, fitness, config, *, seed, runs, generations, chunk, finetune,
 
 def _analyse(spec, state, hist, train_references):
     """Each run's best: its training fitness, its RMS on the paper's reference and on the held-out
-    one; the best run (by the paper's reference), its controller, and the best-so-far curves of
-    the training fitness (runs, generations)."""
+    one; the best run (by the paper's reference), its controller, the best-so-far curves of the
+    training fitness (runs, generations), and the best controller's rollouts (``track``)."""
     import jax
 
-    from rfvjax.tasks import plant
-
     train_fit = np.asarray(state.best_fitness, np.float64)  # (runs,)
-    # Each run's best re-evaluated (batch-invariant: with the paper's reference alone these are
-    # the GA's own figures bit for bit).
-    score = lambda yr: np.asarray(jax.jit(plant.population_rms(spec, yr))(state.best), np.float64)  # noqa: E731
-    best_fit = train_fit if train_references == 0 else score(plant.reference())
-    held_fit = score(plant.reference(plant.excitation(**HELD_OUT)))
+    paper, held = _reevaluate(spec, state.best)
+    best_fit = train_fit if train_references == 0 else paper["rms"]
+    held_fit = held["rms"]
     i = int(np.argmin(best_fit))
     best = jax.tree.map(lambda a: a[i], state.best)
     curves = np.minimum.accumulate(np.asarray(hist["best"], np.float64), axis=1)  # best so far per run
     curves[:, -1] = np.minimum(curves[:, -1], train_fit)  # a final fine-tuning is not in the history
-    return train_fit, best_fit, held_fit, i, best, curves
+    track = {"yr": paper["yr"], "yp": paper["yp"][i], "u": paper["u"][i], "h": paper["h"][i], "conv": paper["conv"][i],
+             "yr_held": held["yr"], "yp_held": held["yp"][i],
+             "rms": float(paper["rms"][i]), "rms_held": float(held["rms"][i])}
+    return train_fit, best_fit, held_fit, i, best, curves, track
 
 
-def _reevaluate(spec, best) -> dict:
-    """The best controller alone on the paper's reference and on the held-out one: rollouts and RMS.
+def _reevaluate(spec, bests) -> tuple:
+    """Every run's best on the paper's reference and on the held-out one: (paper, held), each a
+    dict of the reference ``yr`` (T,) and per-run rollouts ``yp``, ``u``, ``h``, ``conv`` (runs, T)
+    and ``rms`` (runs,) float64.
 
-    The task's own fitness of these rollouts: evaluations are batch-invariant (rfvjax.ordered),
-    so ``rms`` is the GA's figure bit for bit (the summary says whether it is).
+    One compiled program serves both references (the reference is an argument), uncompacted:
+    for a batch of a few dozen controllers compaction's extra branches cost more to compile
+    (18 s against 7 s for 50 runs) than they save in a single call. Evaluations are
+    batch-invariant (rfvjax.ordered) and compaction changes no bit, so with the paper's
+    reference alone ``rms`` is the GA's own figure bit for bit (the summary says whether it is).
     """
     import jax
     import jax.numpy as jnp
 
     from rfvjax.tasks import plant
 
-    yr = plant.reference()
-    yr_held = plant.reference(plant.excitation(**HELD_OUT))
-    sim = jax.jit(lambda c, y: plant.simulate(spec, c, y))
-    yp, u, h, conv = (np.asarray(a) for a in sim(best, jnp.asarray(yr)))
-    yp2, u2, h2, _ = (np.asarray(a) for a in sim(best, jnp.asarray(yr_held)))
-    err = jax.jit(plant.tracking_rms)
-    return {"yr": yr, "yp": yp, "u": u, "h": h, "conv": conv, "yr_held": yr_held, "yp_held": yp2,
-            "rms": float(err(jnp.asarray(yr, yp.dtype), jnp.asarray(yp))),
-            "rms_held": float(err(jnp.asarray(yr_held, yp2.dtype), jnp.asarray(yp2)))}
+    def run(yr):
+        yp, u, h, conv = (np.asarray(a) for a in plant.simulate_population(spec, bests, jnp.asarray(yr),
+                                                                           compact=False))
+        rms = np.asarray(jax.jit(plant.tracking_rms)(jnp.asarray(yr, yp.dtype), jnp.asarray(yp)), np.float64)
+        return {"yr": yr, "yp": yp, "u": u, "h": h, "conv": conv, "rms": rms}
+
+    return run(plant.reference()), run(plant.reference(plant.excitation(**HELD_OUT)))
 
 
 def _figures(out, label, runs, curves, track) -> None:
