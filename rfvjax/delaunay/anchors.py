@@ -44,7 +44,7 @@ class _Tableau(NamedTuple):
     basis: jax.Array  # (n+1,) int32
     T: jax.Array  # (n+1, N)
     xB: jax.Array  # (n+1,)
-    D: jax.Array  # (3, N)
+    D: jax.Array  # (L, N), L cost levels (lp.SiteSet.C)
     pivots: jax.Array  # () int32; set to the cap when a lane gets stuck
     degen: jax.Array  # () int32 consecutive non-improving pivots
     bland: jax.Array  # () bool
@@ -75,7 +75,7 @@ def _tableau_run(ss: SiteSet, tab: _Tableau, cap: int) -> _Tableau:
     """
     N = ss.A.shape[1]
     m = tab.basis.shape[0]
-    feas_tol, piv_tol, tols = tolerances(ss.A.dtype)
+    feas_tol, piv_tol, tols = tolerances(ss.A.dtype, ss.C.shape[0])
     eye = jnp.eye(m, dtype=tab.T.dtype)
 
     def cond(t):
@@ -113,7 +113,7 @@ def _tableau_run(ss: SiteSet, tab: _Tableau, cap: int) -> _Tableau:
 def _tableau_finish(ss: SiteSet, tab: _Tableau, start: LPState, x) -> LPState:
     """Re-prices the tableau's basis exactly; lanes that are not optimal are redone carefully."""
     m = tab.basis.shape[0]
-    feas_tol, _, tols = tolerances(ss.A.dtype)
+    feas_tol, _, tols = tolerances(ss.A.dtype, ss.C.shape[0])
     b = rhs(x)
     Binv = matmul(tab.T[:, -m:], _virtual_inverse(ss))
     B = ss.A[:, tab.basis]

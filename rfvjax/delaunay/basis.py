@@ -20,10 +20,12 @@ __all__ = ["inverse", "refactor", "pivot", "clean_prices", "is_basic", "lex_argm
 
 def clean_prices(ss: SiteSet, basis, D):
     # Basic columns have zero reduced cost by definition; pin them against drift. And once no
-    # virtual vertex is basic the first-level prices are exactly the first-level costs: rounding
-    # would otherwise leave tiny values that confuse the lexicographic tests in float32.
+    # virtual vertex is basic the virtual level's prices (least-virtual's first level) are
+    # exactly its costs: rounding would otherwise leave tiny values that confuse the
+    # lexicographic tests in float32.
     K = ss.rep.shape[0]
-    D = jnp.concatenate([jnp.where(jnp.all(basis < K), ss.C[0], D[0])[None], D[1:]])
+    if ss.C.shape[0] == 3:
+        D = jnp.concatenate([jnp.where(jnp.all(basis < K), ss.C[0], D[0])[None], D[1:]])
     return jnp.where(is_basic(basis, D.shape[1]), 0.0, D)
 
 

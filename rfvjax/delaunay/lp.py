@@ -47,8 +47,11 @@ def check_out_of_hull(rule) -> str:
 MAX_DUAL_PIVOTS = 100
 
 
-def tolerances(dtype):
+def tolerances(dtype, levels: int = 3):
     """Tolerances: feasibility, pivot size, and one per cost level (virtual, lifted, tie-break).
+
+    ``levels``: how many cost levels the site set has (``SiteSet.C.shape[0]``): 3, or 2 under
+    "large-simplex", which has no virtual level; the per-level tuple then holds the last two.
 
     The lifted level's tolerance is the crux in float32: it must exceed the rounding noise of
     the reduced costs (so exact ties on co-spherical sites are seen as ties and go to the
@@ -56,8 +59,8 @@ def tolerances(dtype):
     position (so the triangulation is still Delaunay's).
     """
     if jnp.dtype(dtype) == jnp.float64:
-        return 1e-11, 1e-9, (1e-12, 1e-11, 1e-11)
-    return 2e-6, 1e-5, (1e-6, 1e-5, 1e-5)
+        return 1e-11, 1e-9, (1e-12, 1e-11, 1e-11)[3 - levels:]
+    return 2e-6, 1e-5, (1e-6, 1e-5, 1e-5)[3 - levels:]
 
 
 def _perturbation_matrix(n: int) -> np.ndarray:
@@ -72,7 +75,10 @@ class SiteSet(NamedTuple):
     """One site set prepared for the LP. Columns: K real sites, then n + 1 virtual vertices."""
 
     A: jax.Array  # (n+1, N) float: columns [p - 1/2; 1], N = K + n + 1
-    C: jax.Array  # (3, N) float: lexicographic costs: virtual weight, lifting, tie-break
+    # (L, N) float: lexicographic costs, L = 3 under "least-virtual" (virtual weight, lifting,
+    # tie-break) and 2 under "large-simplex" (lifting, tie-break): its virtual level would be all
+    # zero, and every pricing test would pass over it (1/3 of each pivot's price update).
+    C: jax.Array
     allowed: jax.Array  # (N,) bool: may enter the basis (active, not a later duplicate)
     rep: jax.Array  # (K,) int32: index of the first identical active site
     share: jax.Array  # (K,) float: 1 / size of the duplicate group (0 if inactive)
@@ -84,7 +90,7 @@ class LPState(NamedTuple):
     basis: jax.Array  # (n+1,) int32 column indices
     Binv: jax.Array  # (n+1, n+1) float
     xB: jax.Array  # (n+1,) float basic weights
-    D: jax.Array  # (3, N) float reduced costs, one row per cost level
+    D: jax.Array  # (L, N) float reduced costs, one row per cost level of SiteSet.C
     converged: jax.Array  # () bool: optimal within the iteration cap
     pivots: jax.Array  # () int32: pivots of the last solve
 
@@ -132,10 +138,11 @@ def build(sites: jax.Array, active: jax.Array, out_of_hull: str = DEFAULT_OUT_OF
         )
     else:
         # Virtual vertices lifted like sites: one Delaunay triangulation of all N points, whose
-        # simplices near the hull's boundary may use a virtual vertex even inside the hull. The
-        # first level is then empty (all zero) and the tie-break covers the vertices too.
+        # simplices near the hull's boundary may use a virtual vertex even inside the hull. There
+        # is no virtual level (it would be all zero, its reduced costs exactly +0.0, and every
+        # lexicographic test would pass over it), and the tie-break covers the vertices too.
         pu = pts - 0.5
-        C = jnp.stack([jnp.zeros((K + n + 1,), dtype), fsum(pu * pu, 1), fsum(vecmat(pu, Q) * pu, 1)])
+        C = jnp.stack([fsum(pu * pu, 1), fsum(vecmat(pu, Q) * pu, 1)])
     same = jnp.all(sites[:, None, :] == sites[None, :, :], axis=-1) & active[:, None] & active[None, :]
     rep = jnp.argmax(same, axis=1).astype(jnp.int32)  # first identical active site
     count = jnp.sum(same, axis=1)

@@ -47,7 +47,7 @@ def solve_primal(ss: SiteSet, x: jax.Array, max_pivots: int = 200, enabled=True,
     product).
     """
     N = ss.A.shape[1]
-    feas_tol, piv_tol, tols = tolerances(ss.A.dtype)
+    feas_tol, piv_tol, tols = tolerances(ss.A.dtype, ss.C.shape[0])
     b = rhs(x)
     st0 = refactor(ss, _virtual_basis(ss), x) if start is None else start._replace(xB=matvec(start.Binv, b))
 
@@ -130,7 +130,7 @@ def _dual_run(ss: SiteSet, c: _DualCarry, x: jax.Array, limit) -> _DualCarry:
     on which stage of compaction it was finished in.
     """
     N = ss.A.shape[1]
-    feas_tol, piv_tol, tols = tolerances(ss.A.dtype)
+    feas_tol, piv_tol, tols = tolerances(ss.A.dtype, ss.C.shape[0])
     b = rhs(x)
 
     def cond(c):

@@ -92,7 +92,7 @@ def _neighbours(ss: SiteSet, basis, Binv, D):
     (n+1,) found flags."""
     N = ss.A.shape[1]
     m = basis.shape[0]
-    _, piv_tol, tols = tolerances(ss.A.dtype)
+    _, piv_tol, tols = tolerances(ss.A.dtype, ss.C.shape[0])
     T = matmul(Binv, ss.A)
     D = lex_clamp(D, tols)
     free = ss.allowed & ~is_basic(basis, N)
@@ -124,7 +124,7 @@ def discover(ss: SiteSet, capacity: int) -> Triangulation:
         return jnp.sum(H[bs], axis=-1, dtype=jnp.uint32), jnp.sort(bs, axis=-1)
 
     h0, k0 = key(seed_basis)
-    tols = tolerances(dtype)[2]
+    tols = tolerances(dtype, ss.C.shape[0])[2]
 
     tab = dict(
         basis=jnp.zeros((S, m), jnp.int32).at[0].set(seed_basis),
