@@ -204,6 +204,44 @@ def test_partition_of_unity_and_reproduction(sites, n_active, seed):
     np.testing.assert_allclose(mu[inside] @ f(sites), f(x[inside]), atol=5e-5)
 
 
+@jax.jit
+def _two_and_three_levels(ss, x, y):
+    """Cold solves of x, then warm solves of y from them, on the large-simplex site set ``ss``
+    (two cost levels) and on the same set with the all-zero virtual level it no longer carries."""
+    ss3 = ss._replace(C=jnp.concatenate([jnp.zeros_like(ss.C[:1]), ss.C]))
+
+    def solves(s):
+        cold = jax.vmap(lambda q: delaunay.solve_primal(s, q))(x)
+        return cold, jax.vmap(lambda c, q: delaunay.solve_dual(s, c, q))(cold, y)
+
+    return solves(ss), solves(ss3)
+
+
+@settings(max_examples=25, deadline=None)
+@given(sites=sites_strategy, n_active=st.integers(N_P + 1, K_P), seed=st.integers(0, 2**31 - 1))
+@example(sites=_flat_sites(), n_active=9, seed=2)
+def test_large_simplex_without_its_zero_cost_level_takes_the_same_pivots_to_the_same_bits(sites, n_active, seed):
+    """Large-simplex site sets leave out the virtual cost level, which would be all zero: every
+    lexicographic test passed over it and its reduced costs stayed exactly +0.0. With that level
+    put back, the primal and dual solvers must take the same pivots to the same bits."""
+    rng = np.random.default_rng(seed)
+    sites = np.round(sites, 2)  # coarse grid: co-spherical ties that the tie-break level decides
+    active = np.zeros(K_P, bool)
+    active[rng.choice(K_P, n_active, replace=False)] = True
+    ss = delaunay.build(jnp.asarray(sites, jnp.float32), jnp.asarray(active), "large-simplex")
+    assert ss.C.shape[0] == 2
+    assert delaunay.build(jnp.asarray(sites, jnp.float32), jnp.asarray(active), "least-virtual").C.shape[0] == 3
+    x, y = (jnp.asarray(rng.random((16, N_P)), jnp.float32) for _ in range(2))
+    two, three = _two_and_three_levels(ss, x, y)
+    for a, b in zip(two, three):
+        zero = np.asarray(b.D[:, 0])  # (lanes, N): the virtual level of each lane
+        assert np.all(zero == 0.0) and not np.any(np.signbit(zero))
+        for name in ("basis", "Binv", "xB", "converged", "pivots"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert np.array_equal(a.D, b.D[:, 1:])
+    assert np.any(np.asarray(two[0].pivots) > 0)
+
+
 @settings(max_examples=20, deadline=None)
 @given(sites=sites_strategy, seed=st.integers(0, 2**31 - 1))
 def test_one_at_own_site_and_padding_invariance(sites, seed):
