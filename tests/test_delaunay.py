@@ -777,7 +777,13 @@ _WARM_NAN_SCRIPT = """
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
 from rfvjax import delaunay
-from rfvjax.delaunay import membership, membership_trajectory, tracking
+from rfvjax.delaunay import api, membership, membership_trajectory, tracking
+# The case was recorded when large-simplex site sets carried their all-zero virtual cost level;
+# without rfvjax's XLA flags that level changes how XLA fuses (and rounds) the pivots, so it is
+# put back here, where the solvers give the same bits with or without it under the flags.
+three = lambda ss: ss._replace(C=jnp.concatenate([jnp.zeros_like(ss.C[:1]), ss.C]))  # noqa: E731
+_build = api.build
+api.build = lambda *a: three(_build(*a))
 d = np.load(sys.argv[1])
 sites, active, xs = (jnp.asarray(d[k]) for k in ("sites", "active", "xs"))
 cold = np.asarray(membership(sites, active, xs))
@@ -787,7 +793,7 @@ tracking.recover = lambda ss, st, x, start=None: st  # the solver as it was: no 
 
 @jax.jit
 def raw(sites, active, xs):
-    ss = delaunay.build(sites, active, delaunay.DEFAULT_OUT_OF_HULL)
+    ss = three(delaunay.build(sites, active, delaunay.DEFAULT_OUT_OF_HULL))
     mu, _, info = tracking.track(ss, delaunay.solve_primal(ss, xs[0]), xs)
     return mu, info.converged
 
