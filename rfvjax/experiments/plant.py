@@ -189,7 +189,7 @@ def _reevaluate(spec, bests) -> tuple:
 
     One compiled program serves both references (the reference is an argument), uncompacted:
     for a batch of a few dozen controllers compaction's extra branches cost more to compile
-    (18 s against 7 s for 50 runs) than they save in a single call. Evaluations are
+    (17.9 s against 12.5 s for 50 runs) than they save in a single call. Evaluations are
     batch-invariant (rfvjax.ordered) and compaction changes no bit, so with the paper's
     reference alone ``rms`` is the GA's own figure bit for bit (the summary says whether it is).
     """
@@ -198,10 +198,12 @@ def _reevaluate(spec, bests) -> tuple:
 
     from rfvjax.tasks import plant
 
+    err = jax.jit(plant.tracking_rms)
+
     def run(yr):
         yp, u, h, conv = (np.asarray(a) for a in plant.simulate_population(spec, bests, jnp.asarray(yr),
                                                                            compact=False))
-        rms = np.asarray(jax.jit(plant.tracking_rms)(jnp.asarray(yr, yp.dtype), jnp.asarray(yp)), np.float64)
+        rms = np.asarray(err(jnp.asarray(yr, yp.dtype), jnp.asarray(yp)), np.float64)
         return {"yr": yr, "yp": yp, "u": u, "h": h, "conv": conv, "rms": rms}
 
     return run(plant.reference()), run(plant.reference(plant.excitation(**HELD_OUT)))
