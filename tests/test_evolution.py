@@ -124,6 +124,7 @@ def test_mutation_may_change_frozen_consequents_but_never_frozen_sites():
 
 
 _order = jax.jit(ops._stable_order, static_argnums=1)
+_vorder = jax.jit(jax.vmap(ops._stable_order, in_axes=(0, None)), static_argnums=1)
 
 
 @settings(max_examples=30, deadline=None)
@@ -134,6 +135,10 @@ def test_stable_order_is_a_stable_argsort(levels, K):
     # (few levels, so many) in index order.
     v = np.asarray(levels, np.float32)
     np.testing.assert_array_equal(np.asarray(_order(jnp.asarray(v), K)), np.argsort(v, kind="stable")[:K])
+    # Under vmap too, as the crossover calls it: rows of ties and rows of distinct values.
+    rows = np.stack([v, v[::-1], np.linspace(0.0, 1.0, 64, dtype=np.float32)[::-1]])
+    np.testing.assert_array_equal(np.asarray(_vorder(jnp.asarray(rows), K)),
+                                  np.argsort(rows, axis=1, kind="stable")[:, :K])
 
 
 @pytest.mark.slow

@@ -70,16 +70,15 @@ def _compact(key, sites, coeffs, active, frozen, K):
 
 
 def _stable_order(v, K):
-    """``jnp.argsort(v)[:K]`` (stable) for a short vector v, from ranks instead of a sort.
+    """``jnp.argsort(v)[:K]`` (stable) for a short vector v without NaN, from ``lax.top_k``.
 
-    Why: under vmap XLA:CPU sorts each row through a comparator callback, ~10 us per row of 64,
-    the largest cost of a crossover. Ranks from all pairwise comparisons are elementwise and
-    vectorise (~2.4 us per row), and give the same permutation, ties broken by index.
+    ``top_k`` puts equal elements in index order, so the K largest of ``-v`` are the K smallest
+    of v in a stable sort's order (negation is exact; v's zeros are all +0.0 here). Why not a
+    sort: under vmap XLA:CPU sorts each row through a comparator callback, ~10 us per row of 64.
+    Ranks from all pairwise comparisons (the code before this) vectorised but wrote a (64, 64)
+    matrix per row, ~1/4 of a generation of population 50; ``top_k`` is a kernel of its own.
     """
-    i = jnp.arange(v.shape[0])
-    before = (v[None, :] < v[:, None]) | ((v[None, :] == v[:, None]) & (i[None, :] < i[:, None]))
-    rank = jnp.sum(before, axis=1)  # integer counts: exact in any order
-    return jnp.argmax(rank[None, :] == jnp.arange(K)[:, None], axis=1)
+    return jax.lax.top_k(-v, K)[1]
 
 
 def voronoi_crossover(key, p1: Controller, p2: Controller, spec: ControllerSpec):
@@ -128,8 +127,13 @@ def mutate(key, ind: Controller, params: OperatorParams, spec: ControllerSpec,
     # Draw noise for the one rule only: random bits are a large share of a generation on CPU.
     ds = params.sigma_site * jax.random.normal(k2, ind.sites.shape[1:], ind.sites.dtype)
     dc = params.sigma_coeff * jax.random.normal(k3, ind.coeffs.shape[1:], ind.coeffs.dtype)
-    sites = jnp.where(move[:, None], jnp.clip(ind.sites + ds[None], 0.0, 1.0), ind.sites)
-    coeffs = jnp.where(hit[:, None, None], ind.coeffs + dc[None], ind.coeffs)
+    # The one row written in place, not a select over all K: XLA:CPU fused that select with its
+    # producers (the Gaussian draws, an erfinv each, and crossover's gathers) and recomputed
+    # them for every slot, ~1/4 of a generation. The same values either way.
+    any_free = jnp.any(free)
+    sites = ind.sites.at[k].set(jnp.where(any_free & ~ind.frozen[k], jnp.clip(ind.sites[k] + ds, 0.0, 1.0),
+                                          ind.sites[k]))
+    coeffs = ind.coeffs.at[k].set(jnp.where(any_free, ind.coeffs[k] + dc, ind.coeffs[k]))
     return ind._replace(sites=sites, coeffs=coeffs)
 
 
@@ -166,9 +170,11 @@ def add_site(key, ind: Controller, spec: ControllerSpec, enabled=True) -> Contro
     slot = jnp.argmin(ind.active)  # first inactive slot
     coeff = local_linear_model(ind, z, spec.out_of_hull, enabled)
     hit = (jnp.arange(spec.capacity) == slot) & room
+    # One row written in place, as in mutate: a select over all K slots recomputed the tangent
+    # model's arithmetic for every slot.
     return ind._replace(
-        sites=jnp.where(hit[:, None], z, ind.sites),
-        coeffs=jnp.where(hit[:, None, None], coeff, ind.coeffs),
+        sites=ind.sites.at[slot].set(jnp.where(room, z, ind.sites[slot])),
+        coeffs=ind.coeffs.at[slot].set(jnp.where(room, coeff, ind.coeffs[slot])),
         active=ind.active | hit,
         frozen=ind.frozen & ~hit,
     )
