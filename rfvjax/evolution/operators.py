@@ -122,18 +122,16 @@ def mutate(key, ind: Controller, params: OperatorParams, spec: ControllerSpec,
     k1, k2, k3 = jax.random.split(key, 3)
     free = _free(ind) if frozen_consequents else ind.active
     k = _pick(k1, free)
-    hit = (jnp.arange(spec.capacity) == k) & jnp.any(free)
-    move = hit & ~ind.frozen  # a frozen rule is hit only with frozen_consequents=False
+    hit = jnp.any(free)  # rule k is mutated (free is empty only for an all-frozen controller)
+    move = hit & ~ind.frozen[k]  # a frozen rule is hit only with frozen_consequents=False
     # Draw noise for the one rule only: random bits are a large share of a generation on CPU.
     ds = params.sigma_site * jax.random.normal(k2, ind.sites.shape[1:], ind.sites.dtype)
     dc = params.sigma_coeff * jax.random.normal(k3, ind.coeffs.shape[1:], ind.coeffs.dtype)
     # The one row written in place, not a select over all K: XLA:CPU fused that select with its
     # producers (the Gaussian draws, an erfinv each, and crossover's gathers) and recomputed
     # them for every slot, ~1/4 of a generation. The same values either way.
-    any_free = jnp.any(free)
-    sites = ind.sites.at[k].set(jnp.where(any_free & ~ind.frozen[k], jnp.clip(ind.sites[k] + ds, 0.0, 1.0),
-                                          ind.sites[k]))
-    coeffs = ind.coeffs.at[k].set(jnp.where(any_free, ind.coeffs[k] + dc, ind.coeffs[k]))
+    sites = ind.sites.at[k].set(jnp.where(move, jnp.clip(ind.sites[k] + ds, 0.0, 1.0), ind.sites[k]))
+    coeffs = ind.coeffs.at[k].set(jnp.where(hit, ind.coeffs[k] + dc, ind.coeffs[k]))
     return ind._replace(sites=sites, coeffs=coeffs)
 
 
