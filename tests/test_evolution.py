@@ -123,6 +123,27 @@ def test_mutation_may_change_frozen_consequents_but_never_frozen_sites():
     np.testing.assert_array_equal(np.asarray(m.frozen), np.broadcast_to(frozen, m.frozen.shape))
 
 
+_disabled = jax.jit(jax.vmap(lambda k, a, b: (ops.voronoi_crossover(k, a, b, SPEC, False),
+                                                ops.mutate(k, a, PARAMS.ops, SPEC, True, False),
+                                                ops.mutate(k, a, PARAMS.ops, SPEC, False, False),
+                                                ops.delete_site(k, a, SPEC, False))))
+
+
+def test_a_disabled_operator_returns_its_input_bit_for_bit():
+    # The GA applies each operator's draw through ``enabled`` instead of a select after it: a
+    # disabled operator must be the identity (crossover: copies of the parents), while the
+    # same keys enabled do change most of these individuals.
+    ind = [_individual(s, n_free=3 + s % 5, n_frozen=s % 3) for s in range(8)]
+    a = jax.tree.map(lambda *x: jnp.stack(x), *ind)
+    b = jax.tree.map(lambda *x: jnp.stack(x), *ind[::-1])
+    keys = jax.random.split(jax.random.key(4), 8)
+    (c1, c2), m, mf, d = _disabled(keys, a, b)
+    for got, want in ((c1, a), (c2, b), (m, a), (mf, a), (d, a)):
+        assert_same_bits(got, want)
+    moved = jax.vmap(_mutate)(keys, a)
+    assert np.sum(np.any(np.asarray(moved.coeffs) != np.asarray(a.coeffs), axis=(1, 2, 3))) >= 6
+
+
 _order = jax.jit(ops._stable_order, static_argnums=1)
 _vorder = jax.jit(jax.vmap(ops._stable_order, in_axes=(0, None)), static_argnums=1)
 

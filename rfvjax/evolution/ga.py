@@ -164,19 +164,20 @@ def ask_with_sources(key, state: GAState, params: GAParams, config: GAConfig):
     parents = _tournament(k_sel, score, config.tournament_size, 2 * n_pairs).reshape(n_pairs, 2)
     pick = lambda i: jax.tree.map(lambda a: a[i], state.population)  # noqa: E731
     p1, p2 = pick(parents[:, 0]), pick(parents[:, 1])
-    c1, c2 = jax.vmap(lambda k, a, b: ops.voronoi_crossover(k, a, b, spec))(jax.random.split(k_x, n_pairs), p1, p2)
     u = jax.random.uniform(k_u, (4, 2 * n_pairs))
-    do_x = jnp.concatenate([u[0, :n_pairs], u[0, :n_pairs]]) < params.p_crossover  # one draw per pair
+    # Each operator applies its draw (crossover: one per pair) itself, through ``enabled``: the
+    # same bits as selecting between its result and its input, without a pass over the whole
+    # population per operator.
+    do_x = u[0, :n_pairs] < params.p_crossover
+    c1, c2 = jax.vmap(lambda k, a, b, e: ops.voronoi_crossover(k, a, b, spec, e))(
+        jax.random.split(k_x, n_pairs), p1, p2, do_x)
     kids = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), c1, c2)
-    copies = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), p1, p2)
-    kids = _select(do_x, kids, copies)
     n_kids = 2 * n_pairs
-    mutate = lambda k, c: ops.mutate(k, c, params.ops, spec, config.frozen_consequents)  # noqa: E731
-    mut = jax.vmap(mutate)(jax.random.split(k_m, n_kids), kids)
-    kids = _select(u[1] < params.p_mutation, mut, kids)
+    mutate = lambda k, c, e: ops.mutate(k, c, params.ops, spec, config.frozen_consequents, e)  # noqa: E731
+    kids = jax.vmap(mutate)(jax.random.split(k_m, n_kids), kids, u[1] < params.p_mutation)
     kids = _add_some(k_a, kids, u[2] < params.p_add, spec)
-    dele = jax.vmap(lambda k, c: ops.delete_site(k, c, spec))(jax.random.split(k_d, n_kids), kids)
-    kids = _select(u[3] < params.p_delete, dele, kids)
+    kids = jax.vmap(lambda k, c, e: ops.delete_site(k, c, spec, e))(jax.random.split(k_d, n_kids), kids,
+                                                                     u[3] < params.p_delete)
     elite_idx = jnp.argsort(-score)[:E]
     new = jax.tree.map(lambda e, k: jnp.concatenate([e[elite_idx], k[: P - E]]), state.population, kids)
     # Each kid's first parent: crossover's first child (and a copy) comes from the pair's first

@@ -81,7 +81,7 @@ def _stable_order(v, K):
     return jax.lax.top_k(-v, K)[1]
 
 
-def voronoi_crossover(key, p1: Controller, p2: Controller, spec: ControllerSpec):
+def voronoi_crossover(key, p1: Controller, p2: Controller, spec: ControllerSpec, enabled=True):
     """Exchanges sites across a random hyperplane; each site carries its coefficients.
 
     The hyperplane passes through a uniform point of the unit cube with a uniformly random
@@ -89,6 +89,8 @@ def voronoi_crossover(key, p1: Controller, p2: Controller, spec: ControllerSpec)
     other; child 2 the reverse. Frozen rules come from parent 1 (all individuals share them).
     Too many rules for the capacity: surplus non-frozen rules are dropped at random. Too few
     (below :func:`min_rules`): that child is a copy of its first parent instead.
+    ``enabled=False`` (traced is fine) returns copies of the parents: the GA's draw of whether
+    a pair crosses over, applied in the child's own select instead of a pass over the population.
     """
     K = spec.capacity
     kw, kc, k1, k2 = jax.random.split(key, 4)
@@ -99,30 +101,37 @@ def voronoi_crossover(key, p1: Controller, p2: Controller, spec: ControllerSpec)
     side2 = matvec(p2.sites - c, w) > 0
     free1, free2 = _free(p1), _free(p2)
 
+    sites = jnp.concatenate([p1.sites, p2.sites])
+    coeffs = jnp.concatenate([p1.coeffs, p2.coeffs])
+    frozen = jnp.concatenate([p1.frozen, jnp.zeros_like(p2.frozen)])
+
     def child(key, take1, take2, first):
-        sites = jnp.concatenate([p1.sites, p2.sites])
-        coeffs = jnp.concatenate([p1.coeffs, p2.coeffs])
         active = jnp.concatenate([(p1.active & p1.frozen) | (free1 & take1), free2 & take2])
-        frozen = jnp.concatenate([p1.frozen, jnp.zeros_like(p2.frozen)])
         out = _compact(key, sites, coeffs, active, frozen, K)
-        ok = jnp.sum(out.active) >= min_rules(spec)
+        ok = (jnp.sum(out.active) >= min_rules(spec)) & enabled
         return jax.tree.map(lambda a, b: jnp.where(ok, a, b), out, first)
 
-    return child(k1, side1, ~side2, p1), child(k2, ~side1, side2, p2)
+    # Both children in one vmapped call: one draw of random bits and one top_k for the pair, not
+    # two of each (each is a kernel of its own on XLA:CPU). vmap gives each child the bits of
+    # a call of its own.
+    pair = lambda a, b: jnp.stack([a, b])  # noqa: E731
+    kids = jax.vmap(child)(pair(k1, k2), pair(side1, ~side1), pair(~side2, side2), jax.tree.map(pair, p1, p2))
+    return jax.tree.map(lambda a: a[0], kids), jax.tree.map(lambda a: a[1], kids)
 
 
 def mutate(key, ind: Controller, params: OperatorParams, spec: ControllerSpec,
-           frozen_consequents: bool = True) -> Controller:
+           frozen_consequents: bool = True, enabled=True) -> Controller:
     """Gaussian mutation of one random non-frozen rule: its site and all its coefficients.
 
     Fixed standard deviations (no self-adaptation); the site is clipped to the unit cube.
     ``frozen_consequents=False`` (a static bool) draws the rule among all active ones instead,
-    and a frozen rule drawn keeps its site but has its coefficients mutated.
+    and a frozen rule drawn keeps its site but has its coefficients mutated. ``enabled=False``
+    (traced is fine) returns ``ind`` unchanged.
     """
     k1, k2, k3 = jax.random.split(key, 3)
     free = _free(ind) if frozen_consequents else ind.active
     k = _pick(k1, free)
-    hit = jnp.any(free)  # rule k is mutated (free is empty only for an all-frozen controller)
+    hit = jnp.any(free) & enabled  # rule k is mutated (free is empty only for an all-frozen controller)
     move = hit & ~ind.frozen[k]  # a frozen rule is hit only with frozen_consequents=False
     # Draw noise for the one rule only: random bits are a large share of a generation on CPU.
     ds = params.sigma_site * jax.random.normal(k2, ind.sites.shape[1:], ind.sites.dtype)
@@ -178,10 +187,11 @@ def add_site(key, ind: Controller, spec: ControllerSpec, enabled=True) -> Contro
     )
 
 
-def delete_site(key, ind: Controller, spec: ControllerSpec) -> Controller:
-    """Removes one random non-frozen rule, unless that would leave fewer than min_rules."""
+def delete_site(key, ind: Controller, spec: ControllerSpec, enabled=True) -> Controller:
+    """Removes one random non-frozen rule, unless that would leave fewer than min_rules (or
+    ``enabled`` is False; traced is fine)."""
     free = _free(ind)
     k = _pick(key, free)
-    ok = jnp.any(free) & (jnp.sum(ind.active) > min_rules(spec))
+    ok = jnp.any(free) & (jnp.sum(ind.active) > min_rules(spec)) & enabled
     hit = (jnp.arange(spec.capacity) == k) & ok
     return ind._replace(active=ind.active & ~hit)
