@@ -126,7 +126,8 @@ def test_mutation_may_change_frozen_consequents_but_never_frozen_sites():
 _disabled = jax.jit(jax.vmap(lambda k, a, b: (ops.voronoi_crossover(k, a, b, SPEC, False),
                                                 ops.mutate(k, a, PARAMS.ops, SPEC, True, False),
                                                 ops.mutate(k, a, PARAMS.ops, SPEC, False, False),
-                                                ops.delete_site(k, a, SPEC, False))))
+                                                ops.delete_site(k, a, SPEC, False),
+                                                ops.add_site(k, a, SPEC, False))))
 
 
 def test_a_disabled_operator_returns_its_input_bit_for_bit():
@@ -137,8 +138,8 @@ def test_a_disabled_operator_returns_its_input_bit_for_bit():
     a = jax.tree.map(lambda *x: jnp.stack(x), *ind)
     b = jax.tree.map(lambda *x: jnp.stack(x), *ind[::-1])
     keys = jax.random.split(jax.random.key(4), 8)
-    (c1, c2), m, mf, d = _disabled(keys, a, b)
-    for got, want in ((c1, a), (c2, b), (m, a), (mf, a), (d, a)):
+    (c1, c2), m, mf, d, ad = _disabled(keys, a, b)
+    for got, want in ((c1, a), (c2, b), (m, a), (mf, a), (d, a), (ad, a)):
         assert_same_bits(got, want)
     moved = jax.vmap(_mutate)(keys, a)
     assert np.sum(np.any(np.asarray(moved.coeffs) != np.asarray(a.coeffs), axis=(1, 2, 3))) >= 6

@@ -204,8 +204,8 @@ def _add_some(key, kids, want, spec):
     keys, wanted = jax.random.split(key, n)[idx], want[idx]
 
     def add(keys, sub, wanted):
-        # Kids that want no addition skip the solve (their result is discarded below): the
-        # batch's simplex loop then runs only as long as the wanted lanes need.
+        # Kids that want no addition skip the solve and come back unchanged: the batch's
+        # simplex loop then runs only as long as the wanted lanes need.
         return jax.vmap(lambda k, c, w: ops.add_site(k, c, spec, w))(keys, sub, wanted)
 
     # The second half of the batch is solved only when some kid there wants an addition (at the
@@ -223,8 +223,7 @@ def _add_some(key, kids, want, spec):
                              add(keys[head], part(sub, head), wanted[head]),
                              jax.lax.cond(jnp.any(wanted[tail]), add, lambda k, c, w: c,
                                           keys[tail], part(sub, tail), wanted[tail]))
-    sub = _select(wanted, added, sub)
-    return jax.tree.map(lambda a, b: a.at[idx].set(b), kids, sub)
+    return jax.tree.map(lambda a, b: a.at[idx].set(b), kids, added)
 
 
 def _select(mask, a, b):

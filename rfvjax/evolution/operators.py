@@ -169,11 +169,11 @@ def add_site(key, ind: Controller, spec: ControllerSpec, enabled=True) -> Contro
 
     Its consequent is the current model's tangent linear model at that point, so the output at
     the point of insertion is unchanged (and the model stays continuous, as it always is).
-    ``enabled=False`` (traced is fine) skips the solve: under vmap, a lane whose result the
-    caller discards then costs the batch no pivots.
+    ``enabled=False`` (traced is fine) returns ``ind`` unchanged, like the other operators, and
+    skips the solve: under vmap, a lane that adds nothing then costs the batch no pivots.
     """
     z = jax.random.uniform(key, (spec.n_rule_inputs,), ind.sites.dtype)
-    room = ~jnp.all(ind.active)
+    room = ~jnp.all(ind.active) & enabled
     slot = jnp.argmin(ind.active)  # first inactive slot
     coeff = local_linear_model(ind, z, spec.out_of_hull, enabled)
     hit = (jnp.arange(spec.capacity) == slot) & room
