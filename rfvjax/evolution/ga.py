@@ -29,6 +29,7 @@ from rfvjax.controller import Controller, ControllerSpec
 from rfvjax.delaunay.compaction import flagged_first
 from rfvjax.evolution import operators as ops
 from rfvjax.ordered import fmean, fsum
+from rfvjax.prng import fast
 
 __all__ = ["GAConfig", "GAParams", "GAState", "default_params", "init", "ask", "ask_with_sources", "tell", "revise",
            "diversity"]
@@ -104,7 +105,7 @@ def init(key, config: GAConfig, params: GAParams, apriori: Controller | None = N
     slots 0.. of every individual and frozen; random rules fill the following slots.
     """
     spec, P = config.spec, config.pop_size
-    kn, kc = jax.random.split(key)
+    kn, kc = jax.random.split(fast(key))
     lo, hi = config.init_rules
     n_rules = jax.random.randint(kn, (P,), lo, hi + 1)
     # The population takes the parameters' dtype (float64 ones under jax_enable_x64 would
@@ -160,7 +161,7 @@ def ask_with_sources(key, state: GAState, params: GAParams, config: GAConfig):
     spec, P, E = config.spec, config.pop_size, config.elites
     score = _score(config, state.fitness)
     n_pairs = (P - E + 1) // 2
-    k_sel, k_x, k_m, k_a, k_d, k_u = jax.random.split(key, 6)
+    k_sel, k_x, k_m, k_a, k_d, k_u = jax.random.split(fast(key), 6)
     parents = _tournament(k_sel, score, config.tournament_size, 2 * n_pairs).reshape(n_pairs, 2)
     pick = lambda i: jax.tree.map(lambda a: a[i], state.population)  # noqa: E731
     p1, p2 = pick(parents[:, 0]), pick(parents[:, 1])

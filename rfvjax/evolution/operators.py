@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from rfvjax import delaunay
 from rfvjax.controller import Controller, ControllerSpec
 from rfvjax.ordered import matvec, vecmat
+from rfvjax.prng import fast
 
 __all__ = ["OperatorParams", "voronoi_crossover", "mutate", "add_site", "delete_site", "local_linear_model",
            "min_rules", "random_controller"]
@@ -44,14 +45,14 @@ def _free(ind: Controller):
 
 def _pick(key, mask):
     """A uniformly random index among mask (index 0 if mask is empty)."""
-    g = jnp.where(mask, jax.random.uniform(key, mask.shape), -1.0)
+    g = jnp.where(mask, jax.random.uniform(fast(key), mask.shape), -1.0)
     return jnp.argmax(g)
 
 
 def random_controller(key, spec: ControllerSpec, params: OperatorParams, n_rules, dtype=jnp.float32) -> Controller:
     """Random sites in the unit cube and random consequents; the first ``n_rules`` slots active."""
     K, n, o = spec.capacity, spec.n_rule_inputs, spec.n_rule_outputs
-    k1, k2 = jax.random.split(key)
+    k1, k2 = jax.random.split(fast(key))
     sites = jax.random.uniform(k1, (K, n), dtype)
     coeffs = params.init_coeff_scale * jax.random.normal(k2, (K, o, n + 1), dtype)
     active = jnp.arange(K) < n_rules
@@ -93,7 +94,7 @@ def voronoi_crossover(key, p1: Controller, p2: Controller, spec: ControllerSpec,
     a pair crosses over, applied in the child's own select instead of a pass over the population.
     """
     K = spec.capacity
-    kw, kc, k1, k2 = jax.random.split(key, 4)
+    kw, kc, k1, k2 = jax.random.split(fast(key), 4)
     n = p1.sites.shape[1]
     w = jax.random.normal(kw, (n,), p1.sites.dtype)
     c = jax.random.uniform(kc, (n,), p1.sites.dtype)
@@ -128,7 +129,7 @@ def mutate(key, ind: Controller, params: OperatorParams, spec: ControllerSpec,
     and a frozen rule drawn keeps its site but has its coefficients mutated. ``enabled=False``
     (traced is fine) returns ``ind`` unchanged.
     """
-    k1, k2, k3 = jax.random.split(key, 3)
+    k1, k2, k3 = jax.random.split(fast(key), 3)
     free = _free(ind) if frozen_consequents else ind.active
     k = _pick(k1, free)
     hit = jnp.any(free) & enabled  # rule k is mutated (free is empty only for an all-frozen controller)
@@ -172,7 +173,7 @@ def add_site(key, ind: Controller, spec: ControllerSpec, enabled=True) -> Contro
     ``enabled=False`` (traced is fine) returns ``ind`` unchanged, like the other operators, and
     skips the solve: under vmap, a lane that adds nothing then costs the batch no pivots.
     """
-    z = jax.random.uniform(key, (spec.n_rule_inputs,), ind.sites.dtype)
+    z = jax.random.uniform(fast(key), (spec.n_rule_inputs,), ind.sites.dtype)
     room = ~jnp.all(ind.active) & enabled
     slot = jnp.argmin(ind.active)  # first inactive slot
     coeff = local_linear_model(ind, z, spec.out_of_hull, enabled)
