@@ -51,7 +51,8 @@ def test_the_same_bits_under_vmap_and_in_float64():
     assert _same(jax.vmap(draw)(keys), jax.vmap(lambda k: draw(prng.fast(k)))(keys))
     with jax.enable_x64(True):
         key = jax.random.key(11)
-        for fn in (lambda k: jax.random.uniform(k, (6, 4), jnp.float64), lambda k: jax.random.bits(k, (9,), jnp.uint64)):
+        for fn in (lambda k: jax.random.uniform(k, (6, 4), jnp.float64),
+                   lambda k: jax.random.bits(k, (9,), jnp.uint64)):
             assert _same(fn(key), fn(prng.fast(key)))
 
 
