@@ -5,7 +5,8 @@ keep compile times short). Under :mod:`rfvjax.xla`'s loop option every such loop
 scalar function: ~15 ns a random word, against ~3 ns for the same hash written as 20 rounds of
 elementwise integer operations, which XLA fuses and vectorises (1,000,000 words: 17.0 ms
 against 3.1 ms, float32 AVX, 2026-12-25). The GA draws ~10,000 words a generation in ~20 such
-loops, a quarter of its time.
+loops, a quarter of its time. Each word then passes an exact float division (:func:`_held`),
+so that XLA computes its hash once: a GA generation is 1.1x faster (``benchmarks/RESULTS.md``).
 
 :func:`fast` re-types a threefry key as :data:`IMPL`, a PRNG implementation whose bits, keys
 and folds are threefry2x32's **bit for bit**: the same hash (Salmon et al., "Parallel random
@@ -64,9 +65,7 @@ def _ours(shape):
 
 def _words(key, shape):
     counter = jax.lax.iota(_U32, _size(shape)).reshape(shape)
-    a, b = _hash(key[0], key[1], jnp.zeros(shape, _U32), counter)
-    one = _runtime_one(key)
-    return _held(a, one), _held(b, one)
+    return _hash(key[0], key[1], jnp.zeros(shape, _U32), counter)
 
 
 def _runtime_one(key):
@@ -84,11 +83,16 @@ def _held(w, one):
     consumer broadcasts it to (a draw of one flag per individual, selected over its whole
     genome: 3x slower generations). A float division is "expensive": XLA computes it, and the
     hash inside its fusion, once, and does not duplicate it into consumers that reuse elements.
+    Only the words a caller gets are held (the random bits, a ^ b; a split's two words), once.
     """
     mantissa = _U32(0x3F800000)
-    lo = jax.lax.bitcast_convert_type((w & _U32(0xFFFF)) | mantissa, np.float32) / one
-    hi = jax.lax.bitcast_convert_type((w >> _U32(16)) | mantissa, np.float32) / one
-    lo, hi = (jax.lax.bitcast_convert_type(v, _U32) & _U32(0xFFFF) for v in (lo, hi))
+    lo = jax.lax.bitcast_convert_type((w & _U32(0xFFFF)) | mantissa, np.float32)
+    hi = jax.lax.bitcast_convert_type((w >> _U32(16)) | mantissa, np.float32)
+    # The divisor is an array, not a broadcast scalar: XLA rewrites a division by a broadcast
+    # into a (cheap) multiplication by its reciprocal. 0 * lo is exactly 0 (lo is finite) and
+    # XLA does not fold a float product with 0.
+    one = one + 0.0 * lo
+    lo, hi = (jax.lax.bitcast_convert_type(v / one, _U32) & _U32(0xFFFF) for v in (lo, hi))
     return (hi << _U32(16)) | lo
 
 
@@ -97,7 +101,8 @@ def _split(key, shape):
     if not _ours(shape):
         return _THREEFRY.split(key, shape)
     a, b = _words(key, shape)
-    return jnp.stack([a, b], axis=a.ndim)
+    one = _runtime_one(key)
+    return jnp.stack([_held(a, one), _held(b, one)], axis=a.ndim)
 
 
 def _random_bits(key, bit_width, shape):
@@ -105,9 +110,11 @@ def _random_bits(key, bit_width, shape):
     if not _ours(shape):
         return _THREEFRY.random_bits(key, bit_width, shape)
     a, b = _words(key, shape)
+    one = _runtime_one(key)
     if bit_width == 64:
+        a, b = _held(a, one), _held(b, one)
         return (a.astype(np.uint64) << np.uint64(32)) | b.astype(np.uint64)
-    bits = a ^ b
+    bits = _held(a ^ b, one)
     return bits if bit_width == 32 else bits.astype({8: np.uint8, 16: np.uint16}[bit_width])
 
 
