@@ -32,6 +32,8 @@ def _pair(name, shape):
 
 
 def _same(a, b):
+    # Stricter than conftest's assert_same_bits (array equality): dtype and bytes, so +0 / -0 and
+    # NaN payloads count.
     a, b = np.asarray(a), np.asarray(b)
     return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
 
