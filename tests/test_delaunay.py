@@ -495,6 +495,82 @@ def test_the_batched_fallback_redoes_only_the_failed_lanes_and_gives_their_bits(
             assert not np.any(np.asarray(got.xB)[failed] == 7.0)  # the failed lanes were redone
 
 
+def test_cold_queries_that_fail_verification_are_solved_by_the_primal_method_in_rounds(monkeypatch):
+    """solve_chunk's fallback: queries whose tableau result fails verification (made to fail
+    here for 40 of 100, by a test of the query alone) are solved by the primal method, 16 at a
+    time (three rounds): the same optimal bases and memberships to rounding as the verified
+    path, each failed query's bits equal to its own solve alone, and every other query's bits
+    untouched."""
+    from rfvjax.delaunay import anchors
+    from rfvjax.delaunay.readout import basis_memberships
+
+    rng = np.random.default_rng(21)
+    sites, active = _padded(rng.random((14, 3)), cap=16)
+    sites, active = jnp.asarray(sites, jnp.float32), jnp.asarray(active)
+    x = jnp.asarray(np.concatenate([_inside_queries(rng, np.asarray(sites[:14]), 50), rng.random((50, 3))]),
+                    jnp.float32)
+    fail = jnp.asarray(rng.permutation(100) < 40)
+    tag = x[:, 0] * 3.0 + x[:, 1]  # distinct per query: a query fails alone as it does in the batch
+    failing = tag[fail]
+
+    def solve(qs):
+        ss = delaunay.build(sites, active, delaunay.DEFAULT_OUT_OF_HULL)
+        st = anchors.solve_chunk(ss, anchors.build_anchors(ss, sites, active), qs)
+        return st, jax.vmap(lambda b, Bi, q: basis_memberships(ss, b, Bi, q))(st.basis, st.Binv, qs)
+
+    verified, mu_verified = jax.jit(lambda q: solve(q))(x)  # a fresh function: traced again when patched
+    verify = anchors._tableau_verify
+
+    def failing_verify(ss, tab, q):
+        st = verify(ss, tab, q)
+        return st._replace(converged=st.converged & ~jnp.any(q[0] * 3.0 + q[1] == failing))
+
+    monkeypatch.setattr(anchors, "_tableau_verify", failing_verify)
+    patched = jax.jit(lambda q: solve(q))
+    redone, mu = patched(x)
+    assert bool(redone.converged.all())
+    f = np.asarray(fail)
+    # The same optimal bases (the primal method may order a basis's columns otherwise).
+    np.testing.assert_array_equal(np.sort(np.asarray(redone.basis), 1), np.sort(np.asarray(verified.basis), 1))
+    np.testing.assert_allclose(np.asarray(mu), np.asarray(mu_verified), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(mu)[~f], np.asarray(mu_verified)[~f])
+    assert np.all(np.asarray(redone.pivots)[f] > np.asarray(verified.pivots)[f])  # the primal really ran
+    for i in np.flatnonzero(f)[::9]:  # alone: a batch of two copies (a lone lane is run as two)
+        alone = patched(jnp.stack([x[i], x[i]]))[1][0]
+        np.testing.assert_array_equal(np.asarray(alone), np.asarray(mu)[i])
+
+
+@pytest.mark.parametrize("rule", delaunay.OUT_OF_HULL)
+def test_cold_queries_over_the_cube_start_from_their_orthants_corner(rule):
+    """Cube-wide cold queries start from the anchors at the cube's corners: from the sites'
+    anchors alone (the corners made invalid) they need several times more pivots. Also checks
+    the corner index: a query at a corner's anchor point starts from a basis optimal there (that
+    anchor's) and needs no pivot, whichever corner."""
+    from rfvjax.delaunay import anchors
+
+    rng = np.random.default_rng(22)
+    sites, active = _padded(rng.random((12, 3)), cap=16)
+    sites, active = jnp.asarray(sites, jnp.float32), jnp.asarray(active)
+    x = jnp.asarray(rng.random((400, 3)), jnp.float32)
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def pivots(sites_only, qs):
+        ss = delaunay.build(sites, active, rule)
+        an = anchors.build_anchors(ss, sites, active)
+        if sites_only:
+            an = an._replace(valid=an.valid & (jnp.arange(an.valid.shape[0]) < 16))
+        st = anchors.solve_chunk(ss, an, qs)
+        return st.pivots, st.converged, an
+
+    with_corners, conv, an = pivots(False, x)
+    without, conv_without, _ = pivots(True, x)
+    assert bool(conv.all()) and bool(conv_without.all())
+    assert an.points.shape == (16 + 8, 3) and bool(an.valid[16:].all())
+    assert float(np.mean(without)) > 2.0 * float(np.mean(with_corners))
+    at_corners, conv, _ = pivots(False, an.points[16:])
+    assert bool(conv.all()) and int(np.max(at_corners)) == 0
+
+
 @pytest.mark.parametrize("rule", delaunay.OUT_OF_HULL)
 def test_a_dual_solve_ending_on_a_non_delaunay_simplex_is_not_converged(rule):
     """Primal feasible is not optimal. Rounding at the ratio test's tolerances can walk a long

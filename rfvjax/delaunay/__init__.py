@@ -52,7 +52,8 @@ sites are active:
   are solved once and share their weight equally.
 * Only the right-hand side depends on ``x``, so an optimal basis for one query is dual feasible
   for every query of the same site set. Batched cold queries start a dual simplex from the basis
-  of the nearest *anchor* (one per site), pivoting cheaply on a tableau and then re-pricing the
+  of an *anchor* (solved queries near each site and at the cube's corners; the one whose basis
+  is the least infeasible at the query), pivoting cheaply on a tableau and then re-pricing the
   final basis exactly to verify it (:func:`solve_from_anchors`); rollouts start from the
   previous step's basis (:func:`solve_dual`), which typically needs no pivot at all. A solve
   is *converged* only when its basis is both primal and dual feasible: the dual simplex keeps
@@ -64,7 +65,7 @@ sites are active:
   cell's basis, fresh inverse, dual-feasibility test and neighbours in fixed-capacity tables
   (:mod:`~rfvjax.delaunay.triangulation`); :func:`query` then walks from the cell of the
   query's grid box, stepping across the facet of the most negative weight (the dual simplex's
-  own row choice), ~0.1-1.7 steps a query instead of ~3-11 LP pivots that price every site.
+  own row choice), ~0.1-1.7 steps a query instead of ~1.4-4.6 LP pivots that price every site.
   A walk is accepted by the LP's own tests (primal feasible, exact prices dual feasible), so it
   ends in the LP's simplex; weights come from the cell's fresh inverse, equal to the LP path's
   to rounding (~1e-6), not bit for bit. Queries whose walk fails, and every query of a

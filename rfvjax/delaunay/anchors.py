@@ -7,11 +7,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from rfvjax.delaunay.basis import clean_prices, dual_feasible, inverse, is_basic, lex_argmin, lex_clamp, refactor
-from rfvjax.delaunay.compaction import finish_lanes
-from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances
-from rfvjax.delaunay.simplex import recover, recover_batch, solve_dual, solve_primal
+from rfvjax.delaunay.compaction import compact_round, sized_rounds
+from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances, virtual_side
+from rfvjax.delaunay.simplex import primal_fallback, recover, solve_primal
 from rfvjax.ordered import fsum, matmul, matvec, vecmat
 
 __all__ = ["Anchors", "build_anchors", "solve_from_anchors", "solve_chunk"]
@@ -19,23 +20,54 @@ __all__ = ["Anchors", "build_anchors", "solve_from_anchors", "solve_chunk"]
 class Anchors(NamedTuple):
     """Solved anchor queries of one site set: warm starts for batched cold queries."""
 
-    points: jax.Array  # (K, n)
-    valid: jax.Array  # (K,) bool
-    states: LPState  # batched over K
-    tableaux: jax.Array  # (K, n+1, N) Binv A of each anchor basis
+    points: jax.Array  # (A, n): K near the sites, then the cube's corners (see build_anchors)
+    valid: jax.Array  # (A,) bool
+    states: LPState  # batched over A
+    tableaux: jax.Array  # (A, n+1, N) Binv A of each anchor basis
+
+
+# Out-of-hull anchors: every corner of the cube up to this dimension (64 at n = 6); above it, one
+# corner per site (2^n solves would outgrow the K the rest of the work scales with).
+ALL_CORNERS_UP_TO = 6
+# Corner anchors sit this far inside the cube, so that no anchor lies on the cube's faces, where
+# rhs() clips queries.
+_CORNER_INSET = 0.05
+# The batch of cold queries solved again by the primal method together (see solve_chunk).
+_FALLBACK_LANES = 16
+
+
+def _corners(sites: jax.Array, active: jax.Array, centroid: jax.Array):
+    K, n = sites.shape
+    if n <= ALL_CORNERS_UP_TO:
+        bits = (np.arange(2 ** n)[:, None] >> np.arange(n)) & 1
+        return jnp.asarray(bits, sites.dtype), jnp.ones((2 ** n,), bool)
+    # The corner behind each site as seen from the sites' centroid: the region of the cube the
+    # site's hull facets face.
+    return (sites > centroid).astype(sites.dtype), active
 
 
 def build_anchors(ss: SiteSet, sites: jax.Array, active: jax.Array) -> Anchors:
-    """One anchor per active site, pulled slightly towards the sites' centroid, solved cold."""
+    """Anchor queries, solved cold: one per active site, pulled slightly towards the sites'
+    centroid, then points near the cube's corners (:data:`ALL_CORNERS_UP_TO`).
+
+    Why corners: most of the cube lies outside the sites' hull in a few dimensions (the plant's
+    evolved controllers spend 189 of 250 steps there), and an out-of-hull query's basis holds
+    virtual vertices, which no anchor inside the hull has. From the nearest in-hull anchor such a
+    query took 10.6 dual pivots on average (10,000 queries over the cube, K = 32, n = 6); with
+    the corners and :func:`_tableau_start`'s choice, 4.6.
+    """
     active = active.astype(bool)
     w = active.astype(sites.dtype)
     centroid = vecmat(w, sites) / jnp.maximum(fsum(w), 1.0)
     # Inside the hull (a convex combination), off every face generically, close to its site.
-    points = 0.93 * sites + 0.07 * centroid
+    inner = 0.93 * sites + 0.07 * centroid
+    corners, corners_on = _corners(sites, active, centroid)
+    points = jnp.concatenate([inner, _CORNER_INSET + (1.0 - 2.0 * _CORNER_INSET) * corners])
     solved = jax.vmap(lambda p: solve_primal(ss, p))(points)
     states = jax.vmap(lambda bs, p: refactor(ss, bs, p))(solved.basis, points)  # exact prices
     tableaux = jax.vmap(lambda Bi: matmul(Bi, ss.A))(states.Binv)
-    return Anchors(points=points, valid=active & solved.converged, states=states, tableaux=tableaux)
+    valid = jnp.concatenate([active, corners_on & jnp.any(active)]) & solved.converged
+    return Anchors(points=points, valid=valid, states=states, tableaux=tableaux)
 
 
 class _Tableau(NamedTuple):
@@ -56,15 +88,44 @@ def _virtual_inverse(ss: SiteSet):
     return inverse(ss.A[:, -m:])
 
 
-def _tableau_start(ss: SiteSet, anchors: Anchors, x) -> tuple[_Tableau, LPState]:
-    d = fsum((anchors.points - x) ** 2, 1)
-    i = jnp.argmin(jnp.where(anchors.valid, d, jnp.inf))
-    start = jax.tree.map(lambda a: a[i], anchors.states)
+def _infeasibility(ss: SiteSet, states: LPState, valid, b):
+    """How far each of a batch of anchor bases is from feasible at ``b = rhs(x)``: the sum of its
+    negative weights, a virtual vertex's weight counted :func:`~rfvjax.delaunay.lp.virtual_side`
+    times (barycentric weights measure a distance in units of their simplex's size, and the
+    bounding simplex is that much larger than the cube). Invalid anchors score infinity."""
+    K = ss.rep.shape[0]
+    xB = matvec(states.Binv, b)  # (A, n+1)
+    scale = jnp.where(states.basis >= K, virtual_side(b.shape[0] - 1), 1.0).astype(xB.dtype)
+    return jnp.where(valid, -fsum(jnp.minimum(xB, 0.0) * scale, 1), jnp.inf)
+
+
+def _tableau_start(ss: SiteSet, anchors: Anchors, x) -> _Tableau:
+    """The start of query x: the least infeasible (:func:`_infeasibility`) of the site anchors
+    and, up to :data:`ALL_CORNERS_UP_TO` dimensions, the anchor at the corner of x's orthant of
+    the cube (above it every anchor is scored).
+
+    Measured on 10,000 queries, K = 32, n = 6 (``benchmarks/RESULTS.md``): the nearest site
+    anchor by distance, the earlier choice, took 2.8 dual pivots a query in the hull and 10.6
+    over the whole cube; this choice 1.4 and 4.6. Scoring every corner too gave 1.4 and 2.7,
+    but cost more than it saved: 64 more small solves a query, each about a pivot's work.
+    Without the virtual vertices' factor corner bases looked nearly feasible to in-hull queries
+    (6.6 pivots). The choice reads only x and the anchors, and ties go to the first anchor, so
+    a query's start, hence its bits, does not depend on its batch.
+    """
+    K, n = ss.rep.shape[0], x.shape[0]
+    b = rhs(x)
+    scored = K if n <= ALL_CORNERS_UP_TO else anchors.valid.shape[0]
+    part = jax.tree.map(lambda a: a[:scored], anchors.states)
+    i = jnp.argmin(_infeasibility(ss, part, anchors.valid[:scored], b)).astype(jnp.int32)
+    if n <= ALL_CORNERS_UP_TO:
+        corner = (K + jnp.sum(jnp.where(x > 0.5, 2 ** jnp.arange(n), 0))).astype(jnp.int32)
+        pair = jnp.stack([i, corner])
+        score = _infeasibility(ss, jax.tree.map(lambda a: a[pair], anchors.states), anchors.valid[pair], b)
+        i = jnp.where(score[1] < score[0], corner, i)
     T = anchors.tableaux[i]
-    m = start.basis.shape[0]
-    xB = matvec(matmul(T[:, -m:], _virtual_inverse(ss)), rhs(x))
+    xB = matvec(matmul(T[:, -(n + 1):], _virtual_inverse(ss)), b)
     z = jnp.zeros((), jnp.int32)
-    return _Tableau(start.basis, T, xB, start.D, z, z, jnp.zeros((), bool)), start
+    return _Tableau(anchors.states.basis[i], T, xB, anchors.states.D[i], z, z, jnp.zeros((), bool))
 
 
 def _tableau_run(ss: SiteSet, tab: _Tableau, cap: int) -> _Tableau:
@@ -110,8 +171,9 @@ def _tableau_run(ss: SiteSet, tab: _Tableau, cap: int) -> _Tableau:
     return jax.lax.while_loop(cond, body, tab)
 
 
-def _tableau_finish(ss: SiteSet, tab: _Tableau, start: LPState, x) -> LPState:
-    """Re-prices the tableau's basis exactly; lanes that are not optimal are redone carefully."""
+def _tableau_verify(ss: SiteSet, tab: _Tableau, x) -> LPState:
+    """The tableau's basis re-priced exactly (fresh inverse, fresh reduced costs), converged
+    where it is optimal by :func:`solve_dual`'s tests."""
     m = tab.basis.shape[0]
     feas_tol, _, tols = tolerances(ss.A.dtype, ss.C.shape[0])
     b = rhs(x)
@@ -120,51 +182,58 @@ def _tableau_finish(ss: SiteSet, tab: _Tableau, start: LPState, x) -> LPState:
     Binv = matmul(Binv, 2.0 * jnp.eye(m, dtype=B.dtype) - matmul(B, Binv))
     D = clean_prices(ss, tab.basis, ss.C - matmul(matmul(ss.C[:, tab.basis], Binv), ss.A))
     xB = matvec(Binv, b)
-    dual_ok = dual_feasible(ss, D, tols)
-    optimal = jnp.all(xB >= -feas_tol) & dual_ok & (tab.pivots < MAX_DUAL_PIVOTS)
-    fast = LPState(tab.basis, Binv, xB, D, jnp.ones((), bool), tab.pivots)
-    retry = jax.tree.map(lambda f, a: jnp.where(optimal, f, a), fast, start)
-    st = solve_dual(ss, retry, x)  # no pivot at all for lanes already optimal
-    return st._replace(pivots=jnp.where(optimal, tab.pivots, tab.pivots + st.pivots))
+    optimal = jnp.all(xB >= -feas_tol) & dual_feasible(ss, D, tols) & (tab.pivots < MAX_DUAL_PIVOTS)
+    return LPState(tab.basis, Binv, xB, D, optimal, tab.pivots)
 
 
 def solve_from_anchors(ss: SiteSet, anchors: Anchors, x: jax.Array) -> LPState:
-    """Cold solve of one query: dual simplex from the nearest anchor's basis.
+    """Cold solve of one query: dual simplex from an anchor's basis (:func:`_tableau_start`).
 
-    A cheap tableau pass does the pivots; its basis is then re-priced exactly (fresh inverse,
-    fresh reduced costs) and accepted only if it is optimal by the same tests as
-    :func:`solve_dual`. Lanes that fail (drift, iteration cap) are solved again from the anchor
-    with the careful method, so results are those of :func:`solve_dual` either way.
+    A cheap tableau pass does the pivots; its basis is then re-priced exactly and accepted only
+    if it is optimal by the same tests as :func:`solve_dual`. A query that fails (drift, the
+    iteration cap; a few in 10,000 over the cube, none in the hull) is solved by the primal
+    method from scratch (:func:`recover`): the same optimal basis, the lexicographic tie-break
+    making it unique.
     """
-    tab, start = _tableau_start(ss, anchors, x)
-    st = _tableau_finish(ss, _tableau_run(ss, tab, MAX_DUAL_PIVOTS), start, x)
-    st = recover(ss, st, x)
-    # Without a valid anchor (fewer than n + 1 sites, say) fall back to the primal method.
+    st = recover(ss, _tableau_verify(ss, _tableau_run(ss, _tableau_start(ss, anchors, x), MAX_DUAL_PIVOTS), x), x)
+    # Without a valid anchor (no active site, say) fall back to the primal method.
     return jax.lax.cond(jnp.any(anchors.valid), lambda: st, lambda: solve_primal(ss, x))
 
 
-def solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 5) -> LPState:
+def solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 3) -> LPState:
     """:func:`solve_from_anchors` for a chunk of queries, without lock-step waste.
 
-    Under vmap every lane runs until the slowest is done (up to ~12 pivots where the mean is
-    ~3). So all lanes get ``first_cap`` pivots, then the unfinished ones are gathered into
-    quarter-size batches that run to the end, and scattered back (all at once when more than
-    two such batches would be needed). :func:`_tableau_run` resumes a lane exactly, so every
-    query gets the result it would get alone, whatever the chunk around it.
+    Under vmap every lane runs until the slowest is done (up to ~15 pivots where the mean is
+    ~1.4 in the hull and ~4.6 over the cube, K = 32, n = 6). So the pivots run in rounds
+    (:func:`~rfvjax.delaunay.compaction.sized_rounds`): ``first_cap`` pivots, ``first_cap``
+    more, then to the end, each round's unfinished lanes gathered into the smallest of Q, Q/2
+    and Q/4 lanes that holds them. Lanes that fail verification (or have no valid anchor) are
+    then solved by the primal method, 16 at a time. :func:`_tableau_run` resumes a lane
+    exactly, and each lane's arithmetic is its own (:mod:`rfvjax.ordered`), so every query gets
+    the result it would get alone, whatever the chunk around it.
     """
     Q = qs.shape[0]
-    tab, start = jax.vmap(lambda q: _tableau_start(ss, anchors, q))(qs)
-    tab = jax.vmap(lambda t: _tableau_run(ss, t, first_cap))(tab)
+    tab = jax.vmap(lambda q: _tableau_start(ss, anchors, q))(qs)
     feas_tol = tolerances(ss.A.dtype)[0]
 
     def todo(tab):
         return jnp.any(tab.xB < -feas_tol, axis=1) & (tab.pivots < MAX_DUAL_PIVOTS)
 
-    run = lambda tab, idx: jax.vmap(lambda t: _tableau_run(ss, t, MAX_DUAL_PIVOTS))(tab)  # noqa: E731
-    tab = finish_lanes(tab, todo, max(1, Q // 4), 2, run)
-    st = jax.vmap(lambda t, s0, q: _tableau_finish(ss, t, s0, q))(tab, start, qs)
-    # The fallback's set-up only where needed; one batch size: a rare fallback is not worth the
-    # compile time of gathered ones in a one-off call.
-    st = recover_batch(ss, st, qs, shared_sites=True, levels=1)
-    primal = lambda: jax.vmap(lambda q: solve_primal(ss, q))(qs)  # noqa: E731
-    return jax.lax.cond(jnp.any(anchors.valid), lambda: st, primal)
+    def run(tab, idx, cap):
+        return jax.vmap(lambda t: _tableau_run(ss, t, jnp.minimum(t.pivots + cap, MAX_DUAL_PIVOTS)))(tab)
+
+    tab = sized_rounds(tab, todo, run, (first_cap, first_cap, MAX_DUAL_PIVOTS), levels=3)
+    st = jax.vmap(lambda t, q: _tableau_verify(ss, t, q))(tab, qs)
+    # Every query without a valid anchor (no active site, say) and the few that fail
+    # verification are solved by the primal method, _FALLBACK_LANES at a time.
+    st = st._replace(converged=st.converged & jnp.any(anchors.valid))
+    fallback = jax.vmap(lambda s0, q: primal_fallback(ss, s0, q))
+    if Q <= _FALLBACK_LANES:
+        return jax.lax.cond(jnp.all(st.converged), lambda: st, lambda: fallback(st, qs))
+
+    def redo(t, idx):  # a lane whose primal solve fails too stays unconverged, and is not redone again
+        s0, q, r = t
+        return fallback(s0, q), q, jnp.zeros_like(r)
+
+    return jax.lax.while_loop(lambda t: jnp.any(t[2]), lambda t: compact_round(t, t[2], _FALLBACK_LANES, redo),
+                              (st, qs, ~st.converged))[0]

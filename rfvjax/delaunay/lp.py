@@ -16,7 +16,7 @@ import numpy as np
 from rfvjax.ordered import fsum, vecmat
 
 __all__ = ["SiteSet", "LPState", "Info", "MAX_DUAL_PIVOTS", "OUT_OF_HULL", "DEFAULT_OUT_OF_HULL", "LEGACY_OUT_OF_HULL",
-           "check_out_of_hull",
+           "check_out_of_hull", "virtual_side",
            "tolerances", "build", "rhs"]
 
 # Bounding simplex {z >= -MARGIN, sum(z + MARGIN) <= n (1 + MARGIN) + MARGIN} around [0, 1]^n.
@@ -100,8 +100,13 @@ class Info(NamedTuple):
     pivots: jax.Array  # int32, same batch shape as the queries
 
 
+def virtual_side(n: int) -> float:
+    """The edge length of the bounding simplex's right-angled corner (the unit cube's is 1)."""
+    return n * (1.0 + _MARGIN) + _MARGIN
+
+
 def _virtual_vertices(n: int, dtype) -> jax.Array:
-    side = n * (1.0 + _MARGIN) + _MARGIN
+    side = virtual_side(n)
     v0 = -_MARGIN * np.ones(n)
     return jnp.asarray(np.vstack([v0, v0 + side * np.eye(n)]), dtype)
 
