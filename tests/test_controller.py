@@ -146,7 +146,9 @@ def test_table3_flag_latch_is_the_stated_tie_break(rule):
     mu = np.asarray(C.delaunay.membership(ctrl.sites, ctrl.active, jnp.array([0, 0, 0, 0, 0.5, 0.25]),
                                           out_of_hull=rule))
     np.testing.assert_allclose(mu[:4], [0.25, 0.25, 0.5, 0.0], atol=1e-6)  # sites 00, 01, 10, 11 in (G, y1)
-    assert not np.any(mu[4:])
+    # The query lies on a face of its simplex, so a basic site has weight 0 up to rounding
+    # (3e-8 from some starts of the cold search), like site 11 above.
+    np.testing.assert_allclose(mu[4:], 0.0, atol=1e-6)
 
 
 def test_spec_validation():
