@@ -510,8 +510,8 @@ def test_cold_queries_that_fail_verification_are_solved_by_the_primal_method_in_
     x = jnp.asarray(np.concatenate([_inside_queries(rng, np.asarray(sites[:14]), 50), rng.random((50, 3))]),
                     jnp.float32)
     fail = jnp.asarray(rng.permutation(100) < 40)
-    tag = x[:, 0] * 3.0 + x[:, 1]  # distinct per query: a query fails alone as it does in the batch
-    failing = tag[fail]
+    assert len(np.unique(np.asarray(x[:, 0]))) == 100  # a query's first input tags it, alone as in the batch
+    failing = x[fail, 0]
 
     def solve(qs):
         ss = delaunay.build(sites, active, delaunay.DEFAULT_OUT_OF_HULL)
@@ -523,7 +523,7 @@ def test_cold_queries_that_fail_verification_are_solved_by_the_primal_method_in_
 
     def failing_verify(ss, tab, q):
         st = verify(ss, tab, q)
-        return st._replace(converged=st.converged & ~jnp.any(q[0] * 3.0 + q[1] == failing))
+        return st._replace(converged=st.converged & ~jnp.any(q[0] == failing))
 
     monkeypatch.setattr(anchors, "_tableau_verify", failing_verify)
     patched = jax.jit(lambda q: solve(q))
@@ -534,6 +534,8 @@ def test_cold_queries_that_fail_verification_are_solved_by_the_primal_method_in_
     np.testing.assert_array_equal(np.sort(np.asarray(redone.basis), 1), np.sort(np.asarray(verified.basis), 1))
     np.testing.assert_allclose(np.asarray(mu), np.asarray(mu_verified), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(mu)[~f], np.asarray(mu_verified)[~f])
+    for a, b in zip(jax.tree.leaves(redone), jax.tree.leaves(verified)):  # the other lanes untouched
+        np.testing.assert_array_equal(np.asarray(a)[~f], np.asarray(b)[~f])
     assert np.all(np.asarray(redone.pivots)[f] > np.asarray(verified.pivots)[f])  # the primal really ran
     for i in np.flatnonzero(f)[::9]:  # alone: a batch of two copies (a lone lane is run as two)
         alone = patched(jnp.stack([x[i], x[i]]))[1][0]

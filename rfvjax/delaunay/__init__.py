@@ -52,8 +52,9 @@ sites are active:
   are solved once and share their weight equally.
 * Only the right-hand side depends on ``x``, so an optimal basis for one query is dual feasible
   for every query of the same site set. Batched cold queries start a dual simplex from the basis
-  of an *anchor* (solved queries near each site and at the cube's corners; the one whose basis
-  is the least infeasible at the query), pivoting cheaply on a tableau and then re-pricing the
+  of an *anchor* (solved queries near each site and at the cube's corners: the site anchor
+  whose basis is the least infeasible at the query, or the corner anchor of its orthant if
+  that one is less so), pivoting cheaply on a tableau and then re-pricing the
   final basis exactly to verify it (:func:`solve_from_anchors`); rollouts start from the
   previous step's basis (:func:`solve_dual`), which typically needs no pivot at all. A solve
   is *converged* only when its basis is both primal and dual feasible: the dual simplex keeps

@@ -1,5 +1,6 @@
-"""Cold queries: a dual simplex from the basis of the nearest solved *anchor*, pivoting cheaply
-on a tableau, then verified with exact prices (careful solvers as the fallback)."""
+"""Cold queries: a dual simplex from the basis of a solved *anchor* (near a site or a corner of
+the cube, the least infeasible at the query), pivoting cheaply on a tableau, then verified with
+exact prices (the primal method as the fallback)."""
 
 from __future__ import annotations
 
@@ -132,7 +133,7 @@ def _tableau_run(ss: SiteSet, tab: _Tableau, cap: int) -> _Tableau:
     """Dual simplex pivots with rank-1 tableau updates only, until feasible or ``cap`` pivots.
 
     No inverse refresh and no price recompute: cheap, but it may drift in float32, so
-    :func:`_tableau_finish` verifies the result with exact prices.
+    :func:`_tableau_verify` checks the result with exact prices.
     """
     N = ss.A.shape[1]
     m = tab.basis.shape[0]
@@ -231,9 +232,12 @@ def solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 3
     if Q <= _FALLBACK_LANES:
         return jax.lax.cond(jnp.all(st.converged), lambda: st, lambda: fallback(st, qs))
 
-    def redo(t, idx):  # a lane whose primal solve fails too stays unconverged, and is not redone again
+    def redo(t, idx):
+        # Only the flagged lanes take the fallback's result: a lane pulled in to fill the batch
+        # may be one whose primal solve failed already (it stays unconverged, solved once).
         s0, q, r = t
-        return fallback(s0, q), q, jnp.zeros_like(r)
+        out = jax.tree.map(lambda a, b: jnp.where(r.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fallback(s0, q), s0)
+        return out, q, jnp.zeros_like(r)
 
     return jax.lax.while_loop(lambda t: jnp.any(t[2]), lambda t: compact_round(t, t[2], _FALLBACK_LANES, redo),
                               (st, qs, ~st.converged))[0]

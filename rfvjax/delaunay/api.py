@@ -234,7 +234,7 @@ def membership(sites, active, x, *, chunk: int = 1024, out_of_hull: str = DEFAUL
 
 def prepare(sites, active, *, out_of_hull: str = DEFAULT_OUT_OF_HULL, capacity: int | None = None) -> Prepared:
     """Makes a rule base's sites ready for many :func:`query` calls (checked like
-    :func:`membership`'s): the LP's data, one solved anchor per site, and the whole
+    :func:`membership`'s): the LP's data, the solved anchors (near each site and the cube's corners), and the whole
     triangulation with each cell's neighbours (:mod:`~rfvjax.delaunay.triangulation`), which a
     query then walks instead of pricing every site at every pivot.
 

@@ -232,7 +232,7 @@ def recover_batch(ss: SiteSet, st: LPState, x, *, shared_sites: bool = False, le
     loop over a thousand lanes usually has a few to redo, and the vmapped solve costs every lane
     of its batch a primal set-up and every pivot of the slowest lane. Each level is one more
     compiled primal solve, so ``levels=1`` (the whole batch, as before) suits a one-off call
-    whose compile time counts more than a rare fallback (the cold membership search). Under the
+    whose compile time counts more than a rare fallback. Under the
     simulator's noise the a-priori Khepera controllers left a lane unconverged at ~99% of their
     steps, and each such step paid the cold solve for all lanes (``benchmarks/RESULTS.md``). Each lane's
     result is the same bits in any batch of two or more (:mod:`rfvjax.ordered`), and the lanes
