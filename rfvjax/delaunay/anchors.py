@@ -117,12 +117,12 @@ def _tableau_start(ss: SiteSet, anchors: Anchors, x) -> _Tableau:
     b = rhs(x)
     scored = K if n <= ALL_CORNERS_UP_TO else anchors.valid.shape[0]
     part = jax.tree.map(lambda a: a[:scored], anchors.states)
-    i = jnp.argmin(_infeasibility(ss, part, anchors.valid[:scored], b)).astype(jnp.int32)
+    score = _infeasibility(ss, part, anchors.valid[:scored], b)
+    i = jnp.argmin(score).astype(jnp.int32)
     if n <= ALL_CORNERS_UP_TO:
         corner = (K + jnp.sum(jnp.where(x > 0.5, 2 ** jnp.arange(n), 0))).astype(jnp.int32)
-        pair = jnp.stack([i, corner])
-        score = _infeasibility(ss, jax.tree.map(lambda a: a[pair], anchors.states), anchors.valid[pair], b)
-        i = jnp.where(score[1] < score[0], corner, i)
+        one = jax.tree.map(lambda a: a[corner][None], anchors.states)
+        i = jnp.where(_infeasibility(ss, one, anchors.valid[corner][None], b)[0] < score[i], corner, i)
     T = anchors.tableaux[i]
     xB = matvec(matmul(T[:, -(n + 1):], _virtual_inverse(ss)), b)
     z = jnp.zeros((), jnp.int32)
@@ -229,8 +229,6 @@ def solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 3
     # verification are solved by the primal method, _FALLBACK_LANES at a time.
     st = st._replace(converged=st.converged & jnp.any(anchors.valid))
     fallback = jax.vmap(lambda s0, q: primal_fallback(ss, s0, q))
-    if Q <= _FALLBACK_LANES:
-        return jax.lax.cond(jnp.all(st.converged), lambda: st, lambda: fallback(st, qs))
 
     def redo(t, idx):
         # Only the flagged lanes take the fallback's result: a lane pulled in to fill the batch
@@ -239,5 +237,5 @@ def solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 3
         out = jax.tree.map(lambda a, b: jnp.where(r.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fallback(s0, q), s0)
         return out, q, jnp.zeros_like(r)
 
-    return jax.lax.while_loop(lambda t: jnp.any(t[2]), lambda t: compact_round(t, t[2], _FALLBACK_LANES, redo),
+    return jax.lax.while_loop(lambda t: jnp.any(t[2]), lambda t: compact_round(t, t[2], min(_FALLBACK_LANES, Q), redo),
                               (st, qs, ~st.converged))[0]
