@@ -573,6 +573,43 @@ def test_cold_queries_over_the_cube_start_from_their_orthants_corner(rule):
     assert bool(conv.all()) and int(np.max(at_corners)) == 0
 
 
+@pytest.mark.slow
+def test_above_six_dimensions_each_active_site_has_a_corner_anchor_and_cold_queries_match_scipy():
+    """Above ``ALL_CORNERS_UP_TO`` dimensions the corner anchors are one per site, the corner
+    behind it seen from the active sites' centroid, valid only for active sites; every anchor is
+    then scored. Cube-wide cold queries must still give scipy's large-simplex memberships, and a
+    query at any valid anchor's point starts from a basis optimal there (no pivot)."""
+    from rfvjax.delaunay import anchors
+
+    rng = np.random.default_rng(23)
+    n, K, cap = anchors.ALL_CORNERS_UP_TO + 1, 12, 14
+    raw = rng.random((K, n))
+    sites, active = _padded(raw, cap=cap)
+    sites[K:] = 0.9  # inactive padding: no corner of its own, whatever its coordinates
+    s_j, a_j = jnp.asarray(sites, jnp.float32), jnp.asarray(active)
+
+    @jax.jit
+    def solve(qs):
+        ss = delaunay.build(s_j, a_j, "large-simplex")
+        an = anchors.build_anchors(ss, s_j, a_j)
+        st = anchors.solve_chunk(ss, an, qs)
+        return st.pivots, st.converged, an
+
+    x = rng.random((300, n))
+    _, conv, an = solve(jnp.asarray(x, jnp.float32))
+    assert bool(conv.all())
+    assert an.points.shape == (2 * cap, n)
+    corner_bits = raw > raw.mean(0)
+    want = anchors._CORNER_INSET + (1 - 2 * anchors._CORNER_INSET) * corner_bits
+    np.testing.assert_allclose(np.asarray(an.points[cap:cap + K]), want, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(an.valid), np.r_[active, active])
+    mu = membership(s_j, a_j, jnp.asarray(x, jnp.float32))
+    np.testing.assert_allclose(np.asarray(mu)[:, :K], scipy_large_simplex_membership(raw, x), atol=2e-5)
+    assert float(np.abs(np.asarray(mu)[:, K:]).max()) == 0.0
+    at_anchors, conv, _ = solve(an.points[np.asarray(an.valid)])
+    assert bool(conv.all()) and int(np.max(at_anchors)) == 0
+
+
 @pytest.mark.parametrize("rule", delaunay.OUT_OF_HULL)
 def test_a_dual_solve_ending_on_a_non_delaunay_simplex_is_not_converged(rule):
     """Primal feasible is not optimal. Rounding at the ratio test's tolerances can walk a long
