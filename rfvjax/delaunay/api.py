@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.delaunay.anchors import Anchors, build_anchors, solve_chunk
-from rfvjax.delaunay.compaction import compact_round
+from rfvjax.delaunay.compaction import compact_round, where_lanes
 from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, SiteSet, build, check_out_of_hull
 from rfvjax.delaunay.readout import basis_memberships, refined_xB
 from rfvjax.delaunay.simplex import solve_primal
@@ -110,7 +110,7 @@ def _search_impl(prepared: Prepared, flat, chunk) -> _Found:
         def redo(t, idx):
             # The LP's answer where the walk failed; lanes pulled in to fill a batch keep theirs.
             w, q, todo = t
-            w = jax.tree.map(lambda a, b: jnp.where(todo.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), w, lp(q))
+            w = where_lanes(todo, lp(q), w)
             return w, q, jnp.zeros_like(todo)
 
         def one_round(M):

@@ -6,12 +6,17 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["take", "flagged_first", "compact_round", "finish_lanes", "batch_sizes", "in_smallest_batch",
+__all__ = ["take", "where_lanes", "flagged_first", "compact_round", "finish_lanes", "batch_sizes", "in_smallest_batch",
            "sized_rounds"]
 
 
 def take(tree, idx):
     return jax.tree.map(lambda a: a[idx], tree)
+
+
+def where_lanes(flags, new, old):
+    """Lane by lane (the leading axis of every leaf): ``new`` where ``flags``, else ``old``."""
+    return jax.tree.map(lambda a, b: jnp.where(jnp.reshape(flags, (-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
 def flagged_first(flags, M: int):

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from rfvjax.delaunay.basis import refactor
-from rfvjax.delaunay.compaction import compact_round, take
+from rfvjax.delaunay.compaction import compact_round, take, where_lanes
 from rfvjax.delaunay.lp import Info, LPState, SiteSet, rhs, tolerances
 from rfvjax.delaunay.readout import basis_memberships
 from rfvjax.delaunay.simplex import recover, solve_dual, virtual_start
@@ -180,18 +180,14 @@ def _search_lanes(ss, st, xs, R) -> _Path:
 
     M = max(2, P // 2)  # lanes rebuilt together; never a gathered batch of one (see compaction)
 
-    def at_lanes(mask, a, o):
-        return jnp.where(jnp.reshape(mask, (P,) + (1,) * (a.ndim - 1)), a, o)
-
     def rebuild(st, xb, need):
         """The block start's fresh inverse for the lanes that ``need`` it, M at a time; returns
         the new states and the lanes that got one."""
         if M >= P:
-            return jax.tree.map(lambda a, o: at_lanes(need, a, o), jax.vmap(_start_block)(ss, st, xb), st), need
+            return where_lanes(need, jax.vmap(_start_block)(ss, st, xb), st), need
         def run(sub, idx):  # lanes pulled in only to fill the batch keep their state
-            got = lambda a: jnp.reshape(need[idx], (M,) + (1,) * (a.ndim - 1))  # noqa: E731
             fresh_st = jax.vmap(_start_block)(take(ss, idx), sub, xb[idx])
-            return jax.tree.map(lambda b, a: jnp.where(got(a), b, a), fresh_st, sub)
+            return where_lanes(need[idx], fresh_st, sub)
 
         # The gathered lanes are the first M that need it (compaction.flagged_first).
         return compact_round(st, need, M, run), need & (jnp.cumsum(need) <= M)
@@ -203,7 +199,7 @@ def _search_lanes(ss, st, xs, R) -> _Path:
         # rebuild, the inverse and prices are that rebuild's, bit for bit (the same basis, the
         # same arithmetic): only the weights are new. The other lanes are rebuilt M at a time;
         # lanes left over wait one iteration.
-        st = c.st._replace(xB=at_lanes(begin, matvec(c.st.Binv, jax.vmap(rhs)(xb[:, 0])), c.st.xB))
+        st = c.st._replace(xB=where_lanes(begin, matvec(c.st.Binv, jax.vmap(rhs)(xb[:, 0])), c.st.xB))
         st, rebuilt = rebuild(st, xb, begin & c.dirty)
         on = (c.blk < nb) & ~(begin & c.dirty & ~rebuilt)
         t_bad, new = jax.vmap(_next_change)(ss, st, xb, c.t0, start)
@@ -222,8 +218,7 @@ def _search_lanes(ss, st, xs, R) -> _Path:
         s = jnp.where(changed, first + t_bad, Tp)
         conv = c.conv.at[lanes, s].set(new.converged, mode="drop")
         piv = c.piv.at[lanes, s].set(new.pivots, mode="drop")
-        st = jax.tree.map(lambda a, o: at_lanes(changed, a, o), new, st)
-        st = jax.tree.map(lambda a, o: at_lanes(on, a, o), st, c.st)
+        st = where_lanes(on, where_lanes(changed, new, st), c.st)
         t0 = jnp.where(changed, t_bad + 1, R)
         done = t0 >= R
         return _Lanes(st, i32(jnp.where(on & done, c.blk + 1, c.blk)), i32(jnp.where(on, jnp.where(done, 0, t0), c.t0)),

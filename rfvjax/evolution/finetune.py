@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import optax
 
 from rfvjax.controller import Controller
+from rfvjax.delaunay.compaction import where_lanes
 from rfvjax.ordered import fsum
 
 __all__ = ["FinetuneConfig", "finetune"]
@@ -131,9 +132,6 @@ def finetune(fitness_fn: Callable[[Controller], jax.Array], pop: Controller, fit
         # Sum of independent losses: the gradient block of individual i is its own gradient.
         return jnp.sum(jnp.where(jnp.isfinite(ls), ls, 0.0)), ls
 
-    def keep(better, new, old):
-        return jax.tree.map(lambda a, b: jnp.where(better.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
-
     def apply(params, upd):
         new = optax.apply_updates(params, upd)
         if config.sites:
@@ -144,7 +142,7 @@ def finetune(fitness_fn: Callable[[Controller], jax.Array], pop: Controller, fit
         params, opt_state, best_p, best_l = carry
         (_, ls), g = jax.value_and_grad(total, has_aux=True)(params)
         better = ls < best_l
-        best_p = keep(better, params, best_p)
+        best_p = where_lanes(better, params, best_p)
         best_l = jnp.where(better, ls, best_l)
         g = jax.tree.map(lambda m, a: jnp.where(m, a, 0.0), mask, g)
         upd, opt_state = jax.vmap(opt.update)(g, opt_state, params)
@@ -155,7 +153,7 @@ def finetune(fitness_fn: Callable[[Controller], jax.Array], pop: Controller, fit
     (params, _, best_p, best_l), _ = jax.lax.scan(step, init, None, length=config.steps)
     last = losses(params)  # the final iterate has not been scored yet
     better = last < best_l
-    best_p = keep(better, params, best_p)
+    best_p = where_lanes(better, params, best_p)
     best_l = jnp.where(better, last, best_l)
     best = with_params(best_p)
     best_c = best.coeffs
