@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.delaunay.basis import clean_prices, dual_feasible, inverse, is_basic, lex_argmin, lex_clamp, refactor
-from rfvjax.delaunay.compaction import compact_round, sized_rounds, where_lanes
+from rfvjax.delaunay.compaction import redo_flagged, sized_rounds
 from rfvjax.delaunay.lp import MAX_DUAL_PIVOTS, LPState, SiteSet, rhs, tolerances, virtual_side
 from rfvjax.delaunay.simplex import primal_fallback, recover, solve_primal
 from rfvjax.ordered import fsum, matmul, matvec, vecmat
@@ -229,12 +229,4 @@ def solve_chunk(ss: SiteSet, anchors: Anchors, qs: jax.Array, first_cap: int = 3
     # verification are solved by the primal method, _FALLBACK_LANES at a time.
     st = st._replace(converged=st.converged & jnp.any(anchors.valid))
     fallback = jax.vmap(lambda s0, q: primal_fallback(ss, s0, q))
-
-    def redo(t, idx):
-        # Only the flagged lanes take the fallback's result: a lane pulled in to fill the batch
-        # may be one whose primal solve failed already (it stays unconverged, solved once).
-        s0, q, r = t
-        return where_lanes(r, fallback(s0, q), s0), q, jnp.zeros_like(r)
-
-    return jax.lax.while_loop(lambda t: jnp.any(t[2]), lambda t: compact_round(t, t[2], min(_FALLBACK_LANES, Q), redo),
-                              (st, qs, ~st.converged))[0]
+    return redo_flagged((st, qs), ~st.converged, min(_FALLBACK_LANES, Q), lambda t: (fallback(*t), t[1]))[0]

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfvjax.delaunay.anchors import Anchors, build_anchors, solve_chunk
-from rfvjax.delaunay.compaction import compact_round, where_lanes
+from rfvjax.delaunay.compaction import redo_flagged
 from rfvjax.delaunay.lp import DEFAULT_OUT_OF_HULL, Info, SiteSet, build, check_out_of_hull
 from rfvjax.delaunay.readout import basis_memberships, refined_xB
 from rfvjax.delaunay.simplex import solve_primal
@@ -107,22 +107,14 @@ def _search_impl(prepared: Prepared, flat, chunk) -> _Found:
         last = min(B, chunk)
         small = [16] if 16 < last else []  # the one LP batch size below the rounds'
 
-        def redo(t, idx):
+        def redo(M):
             # The LP's answer where the walk failed; lanes pulled in to fill a batch keep theirs.
-            w, q, todo = t
-            w = where_lanes(todo, lp(q), w)
-            return w, q, jnp.zeros_like(todo)
+            return lambda t: redo_flagged(t[:2], t[2], M, lambda u: (lp(u[1]), u[1]))
 
-        def one_round(M):
-            return lambda t: compact_round(t, t[2], M, redo)
-
-        def rounds(t):
-            return jax.lax.while_loop(lambda t: jnp.any(t[2]), one_round(last), t)
-
-        t = (walked, qs, ~walked.converged)  # the walk's flag: found
+        failed = ~walked.converged  # the walk's flag: found
         bounds = jnp.asarray([0] + small, jnp.int32)
-        j = jnp.searchsorted(bounds, jnp.sum(t[2], dtype=jnp.int32))  # 0: none failed
-        return jax.lax.switch(j, [lambda t: t] + [one_round(M) for M in small] + [rounds], t)[0]
+        j = jnp.searchsorted(bounds, jnp.sum(failed, dtype=jnp.int32))  # 0: none failed
+        return jax.lax.switch(j, [lambda t: t[:2]] + [redo(M) for M in small] + [redo(last)], (walked, qs, failed))[0]
 
     if Q == 1:
         # A batch of one is squeezed away and compiled with other fusions (fused multiply-adds

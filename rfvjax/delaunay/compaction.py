@@ -6,8 +6,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["take", "where_lanes", "flagged_first", "compact_round", "finish_lanes", "batch_sizes", "in_smallest_batch",
-           "sized_rounds"]
+__all__ = ["take", "where_lanes", "flagged_first", "compact_round", "redo_flagged", "finish_lanes", "batch_sizes",
+           "in_smallest_batch", "sized_rounds"]
 
 
 def take(tree, idx):
@@ -40,6 +40,19 @@ def compact_round(tree, todo, M: int, run):
     (a resumable solver's loop does not start for them)."""
     idx = flagged_first(todo, M)  # unfinished lanes in order
     return jax.tree.map(lambda a, b: a.at[idx].set(b), tree, run(take(tree, idx), idx))
+
+
+def redo_flagged(tree, flags, M: int, fn):
+    """``fn(lanes)`` for the ``flags``-ed lanes of ``tree``, M lanes a round (the flagged ones
+    first, :func:`compact_round`) until none is left. Each flagged lane takes ``fn``'s result
+    once; lanes pulled in only to fill a batch keep their own, even where ``fn`` would change
+    them (a lane whose redo failed already is not redone). ``fn`` returns ``lanes``' structure."""
+
+    def run(t, idx):
+        lanes, f = t
+        return where_lanes(f, fn(lanes), lanes), jnp.zeros_like(f)
+
+    return jax.lax.while_loop(lambda c: jnp.any(c[1]), lambda c: compact_round(c, c[1], M, run), (tree, flags))[0]
 
 
 def finish_lanes(tree, todo, M: int, many: int, run):
